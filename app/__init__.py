@@ -1,0 +1,1 @@
+"""FARM Lab application: backend API, lab runtime, live view, command line."""

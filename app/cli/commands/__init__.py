@@ -1,0 +1,1 @@
+"""One module per ``farm`` subcommand; each exposes ``register(subparsers)``."""

@@ -1,0 +1,1 @@
+"""Calibrations: width<->motor fit, ArUco grip width, hand-eye."""

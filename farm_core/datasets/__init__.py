@@ -1,0 +1,1 @@
+"""Synchronisation, dataset building per policy variant, the training dataset, LeRobot export."""

@@ -1,0 +1,1 @@
+"""Device interfaces, their sample types, and the real drivers (simulated twins live in ``sim``)."""

@@ -1,0 +1,6 @@
+"""Rig description (TOML), driver registry, and the Rig that holds one device of each kind."""
+
+from farm_core.rig.config import DeviceConfig, RigConfig, load_rig_config
+from farm_core.rig.rig import Rig, build_rig
+
+__all__ = ["DeviceConfig", "Rig", "RigConfig", "build_rig", "load_rig_config"]
