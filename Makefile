@@ -33,10 +33,23 @@ $(STAMP): pyproject.toml requirements.lock $(SYS_STAMP)
 	$(BIN)/pip install -q -c requirements.lock -e '.[dev]'
 	@touch $@
 
-frontend/dist/index.html: $(shell find frontend/src frontend/package.json frontend/index.html -type f 2>/dev/null)
-	@if [ -f frontend/package.json ]; then cd frontend && npm ci --no-audit --no-fund --loglevel=error && npm run build; fi
+FRONTEND_SRC := $(shell find frontend/src -type f -not -name schema.d.ts 2>/dev/null) frontend/index.html frontend/vite.config.ts frontend/tsconfig.json
 
-frontend: $(if $(wildcard frontend/package.json),frontend/dist/index.html,)
+frontend/node_modules/.installed: frontend/package.json frontend/package-lock.json
+	cd frontend && npm ci --no-audit --no-fund --loglevel=error
+	@touch $@
+
+# The dashboard's typed client is generated from the backend's OpenAPI schema at build time.
+frontend/openapi.json: $(STAMP) $(shell find app/api -name '*.py') app/main.py
+	$(BIN)/python -m app.openapi_dump $@
+
+frontend/src/api/schema.d.ts: frontend/openapi.json frontend/node_modules/.installed
+	cd frontend && npx openapi-typescript ./openapi.json -o ./src/api/schema.d.ts
+
+frontend/dist/index.html: frontend/src/api/schema.d.ts $(FRONTEND_SRC)
+	cd frontend && npm run build
+
+frontend: frontend/dist/index.html
 
 run: install frontend
 	$(BIN)/farm serve --rig sim

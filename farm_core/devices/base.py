@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from types import TracebackType
 from typing import Generic, Protocol, Self, TypeVar
 
@@ -25,18 +26,37 @@ S = TypeVar("S", bound=_Timestamped)
 
 
 class SampleBuffer(Generic[S]):
-    """Thread-safe holder of the newest sample with a condition to wait for the next one."""
+    """Thread-safe holder of the newest sample with a condition to wait for the next one, and subscribers
+    that receive every sample in order (for consumers that must not lose any, like the recorder)."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._latest: S | None = None
         self._count = 0
+        self._subscribers: tuple[Callable[[S], None], ...] = ()
 
     def publish(self, sample: S) -> None:
         with self._cond:
             self._latest = sample
             self._count += 1
             self._cond.notify_all()
+            subscribers = self._subscribers
+        for fn in subscribers:
+            fn(sample)
+
+    def subscribe(self, fn: Callable[[S], None]) -> Callable[[], None]:
+        """Call ``fn(sample)`` on the publishing thread for every later sample; returns an unsubscribe.
+
+        ``fn`` must be quick (a queue put): it runs inside the driver's or simulation's publishing loop.
+        """
+        with self._cond:
+            self._subscribers = (*self._subscribers, fn)
+
+        def unsubscribe() -> None:
+            with self._cond:
+                self._subscribers = tuple(f for f in self._subscribers if f is not fn)
+
+        return unsubscribe
 
     @property
     def count(self) -> int:
@@ -123,6 +143,10 @@ class Device(ABC, Generic[S]):
     # -- samples ---------------------------------------------------------------------------------
     def _publish(self, sample: S) -> None:
         self._buffer.publish(sample)
+
+    def subscribe(self, fn: Callable[[S], None]) -> Callable[[], None]:
+        """Receive every sample this device publishes from now on (see :meth:`SampleBuffer.subscribe`)."""
+        return self._buffer.subscribe(fn)
 
     @property
     def sample_count(self) -> int:

@@ -1,0 +1,136 @@
+"""FEATS force estimation speed: ms per frame (batch 1) per backend, estimator alone and frame -> totals.
+
+For every backend of :class:`farm_core.force.estimator.ForceEstimator` it reports the median time of the
+network alone and of the whole path from a 240x320 uint8 frame to the totals (tensor conversion, network,
+un-normalisation, sums), and how far its grids are from the eager fp32 reference on real and simulated
+frames (``max_rel_dev``: the largest cell deviation over the largest reference cell magnitude, per frame,
+maximised over frames). On CUDA (when present) the same is measured on the GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from farm_core.force.estimator import BACKENDS, DEFAULT_BACKEND, SIM_WEIGHTS, ForceEstimator
+from farm_core.force.preprocess import feats_crop, to_input_tensor
+
+TOLERANCE = 0.01  # outputs must stay within 1% of the eager fp32 reference
+FIXTURE_NAMES = ("cuboid_10-2-284.png", "nocontact_rgb.png")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--iters", type=int, default=30, help="timed iterations per measurement")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--weights", default=str(SIM_WEIGHTS))
+    parser.add_argument(
+        "--backends",
+        default=",".join(b for b in BACKENDS if b != "compile"),
+        help=f"comma-separated subset of {','.join(BACKENDS)} (compile takes a minute to start)",
+    )
+    parser.add_argument("--fixtures", default=None, help="folder with real GelSight frames for the deviation check")
+
+
+def _frames(fixtures: str | None) -> list[np.ndarray]:
+    frames: list[np.ndarray] = []
+    folder = Path(fixtures) if fixtures else Path(__file__).resolve().parents[2].parent / "shared/fixtures/gelsight"
+    for name in FIXTURE_NAMES:
+        bgr = cv2.imread(str(folder / name))
+        if bgr is not None:
+            frames.append(np.ascontiguousarray(bgr[..., ::-1]))
+    try:
+        from sim.tactile.dataset import TactileDataGenerator
+
+        gen = TactileDataGenerator(seed=7)
+        frames += [gen.sample().image for _ in range(6)]
+    except ImportError:  # pragma: no cover - sim is part of this repository
+        pass
+    if not frames:
+        frames = [np.full((240, 320, 3), 128, np.uint8)]
+    return frames
+
+
+def _time_ms(fn: Any, iters: int, warmup: int, sync: Any = None) -> float:
+    for _ in range(warmup):
+        fn()
+    if sync:
+        sync()
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        if sync:
+            sync()
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
+
+
+def _measure(
+    est: ForceEstimator, frames: list[np.ndarray], ref: list[np.ndarray] | None, args: Any
+) -> tuple[dict[str, Any], list[np.ndarray]]:
+    dev = est.device
+    sync = torch.cuda.synchronize if dev.type == "cuda" else None
+    frame = frames[0]
+    x = to_input_tensor(frame, channels_last=est.channels_last).to(dev)
+    t_start = time.perf_counter()
+    est.network(x)  # builds the backend (trace/compile)
+    setup_s = time.perf_counter() - t_start
+    net_ms = _time_ms(lambda: est.network(x), args.iters, args.warmup, sync)
+    path_ms = _time_ms(lambda: est.estimate(frame), args.iters, args.warmup, sync)
+    raw = np.asarray(cv2.resize(frame, (640, 480)), dtype=np.uint8)
+    raw_ms = _time_ms(lambda: est.estimate(feats_crop(raw)), max(5, args.iters // 3), 2, sync)
+    grids = [est.estimate(f).grid_n for f in frames]
+    out: dict[str, Any] = {
+        "ms_per_frame_network": round(net_ms, 3),
+        "ms_per_frame_frame_to_totals": round(path_ms, 3),
+        "ms_per_frame_raw_frame_to_totals": round(raw_ms, 3),
+        "setup_s": round(setup_s, 2),
+    }
+    if ref is not None:
+        rel = [float(np.abs(g - r).max() / max(np.abs(r).max(), 1e-6)) for g, r in zip(grids, ref, strict=True)]
+        tot = [float(np.abs(g.sum(axis=(1, 2)) - r.sum(axis=(1, 2))).max()) for g, r in zip(grids, ref, strict=True)]
+        out["max_rel_dev"] = round(max(rel), 6)
+        out["max_total_dev_n"] = round(max(tot), 6)
+        out["within_1pct"] = max(rel) <= TOLERANCE
+    return out, grids
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    torch.set_num_threads(args.threads)
+    frames = _frames(args.fixtures)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    ref_est = ForceEstimator.load(args.weights, backend="eager")
+    ref = [ref_est.estimate(f).grid_n for f in frames]
+    cpu: dict[str, Any] = {}
+    for b in backends:
+        est = ForceEstimator.load(args.weights, backend=b)
+        cpu[b], _ = _measure(est, frames, ref, args)
+    ok = {b: r for b, r in cpu.items() if r.get("within_1pct")}
+    best = min(ok, key=lambda b: ok[b]["ms_per_frame_network"]) if ok else None
+    result: dict[str, Any] = {
+        "threads": args.threads,
+        "batch": 1,
+        "frames_checked": len(frames),
+        "default_backend": DEFAULT_BACKEND,
+        "cpu": cpu,
+        "fastest_within_1pct": best,
+        "ms_per_frame": cpu[best]["ms_per_frame_network"] if best else None,
+        "ms_per_frame_frame_to_totals": cpu[best]["ms_per_frame_frame_to_totals"] if best else None,
+        "target_ms": 10.0,
+    }
+    if torch.cuda.is_available():
+        cuda: dict[str, Any] = {}
+        for b in ("eager", "channels_last", "bf16"):
+            est = ForceEstimator.load(args.weights, device="cuda", backend=b)
+            cuda[b], _ = _measure(est, frames, ref, args)
+        result["cuda"] = cuda
+        result["cuda_device"] = torch.cuda.get_device_name(0)
+    return result

@@ -1,0 +1,337 @@
+"""stream: image streams of the viser live view delivered to one websocket client (fps, latency, CPU).
+
+A task's scripted expert demonstrates in simulation, paced to real time (:class:`ExpertDemo`: the scene a
+person watches while recording, so every stream changes); one websocket client speaking viser's wire
+protocol (:func:`decode_frame`) counts the image updates it receives per stream. The view sends an image
+only when it differs from the last one, so a stream's fps is bounded by what the rig produces
+(``produced_fps``, the simulator's camera and tactile rates). Latency is from the sample's capture (carried
+from the device clock to the host clock) to the arrival at the client of the newest update sent before it.
+CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
+because other programs share the machine, the report also gives the machine's load, the share of a core a
+runnable thread gets (``cpu_share_per_thread`` = cores / max(load, cores)), and the CPU cost per delivered
+frame of the view's and viser's own threads (``server_cpu_ms_per_frame``, measured per thread, so the
+simulation's share does not blur it) and the frames one free core could stream at that cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgspec
+import numpy as np
+import psutil
+import viser
+import zstandard
+from websockets.asyncio.client import ClientConnection, connect
+
+from app.cli.output import progress
+from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
+
+#: the targets of issue 9 (one client, each image stream)
+TARGET_FPS = 25.0
+TARGET_P95_LATENCY_MS = 100.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=10.0, help="measurement window")
+    parser.add_argument("--baseline-seconds", type=float, default=4.0, help="CPU baseline without the view")
+    parser.add_argument("--warmup-seconds", type=float, default=3.0, help="connection and first scene")
+    parser.add_argument("--port", type=int, default=0, help="viser port (0: pick a free one)")
+    parser.add_argument("--task", default="grape", help="the task whose scripted expert the view watches")
+    parser.add_argument("--camera-width", type=int, default=848)
+    parser.add_argument("--camera-height", type=int, default=480)
+    parser.add_argument(
+        "--no-feats", action="store_true", help="show the simulator's ground-truth force even when FEATS weights exist"
+    )
+
+
+def decode_frame(frame: bytes) -> list[dict[str, Any]]:
+    """The messages of one server->client websocket frame of viser 1.x.
+
+    Layout: 8 bytes msgpack length, 8 bytes zstd length (little endian), the zstd-compressed msgpack of
+    ``{"messages": [...], ...}``, then raw binary buffers (not decoded here).
+    """
+    inner_len = int.from_bytes(frame[0:8], "little")
+    comp_len = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + comp_len], max_output_size=inner_len)
+    payload = msgspec.msgpack.decode(inner)
+    return list(payload.get("messages", ()))
+
+
+def encode_message(type_name: str, **fields: Any) -> bytes:
+    """A client->server viser message (msgpack of the message's fields and its ``type``)."""
+    return msgspec.msgpack.encode({**fields, "type": type_name})
+
+
+@dataclass
+class ViserClient:
+    """A websocket client of a viser server on its own thread; records message arrivals.
+
+    ``on_message(msg, arrival_ns)`` is called for every decoded message on the client's thread.
+    """
+
+    url: str
+    on_message: Callable[[dict[str, Any], int], None]
+    connected: threading.Event = field(default_factory=threading.Event)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _loop: asyncio.AbstractEventLoop | None = None
+    _ws: ClientConnection | None = None
+    _thread: threading.Thread | None = None
+    error: BaseException | None = None
+
+    @property
+    def native_id(self) -> int | None:
+        """The OS thread id of the client's thread (to leave it out of server CPU figures)."""
+        return self._thread.native_id if self._thread is not None else None
+
+    def start(self, timeout_s: float = 10.0) -> ViserClient:
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), name="viser-client", daemon=True)
+        self._thread.start()
+        if not self.connected.wait(timeout_s):
+            raise TimeoutError(f"no websocket connection to {self.url} within {timeout_s} s: {self.error}")
+        return self
+
+    async def _run(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        try:
+            subprotocol = f"viser-v{viser.__version__}"
+            async with connect(self.url, subprotocols=[subprotocol], max_size=None) as ws:  # type: ignore[list-item]
+                self._ws = ws
+                # a browser reports its viewport camera first; viser counts a client as connected from then on
+                await ws.send(
+                    encode_message(
+                        "ViewerCameraMessage",
+                        wxyz=(1.0, 0.0, 0.0, 0.0),
+                        position=(1.0, -1.0, 1.0),
+                        fov=1.0,
+                        near=0.01,
+                        far=100.0,
+                        image_height=720,
+                        image_width=1280,
+                        look_at=(0.0, 0.0, 0.0),
+                        up_direction=(0.0, 0.0, 1.0),
+                    )
+                )
+                self.connected.set()
+                while not self._stop.is_set():
+                    try:
+                        raw = await asyncio.wait_for(ws.recv(), timeout=0.2)
+                    except TimeoutError:
+                        continue
+                    if not isinstance(raw, bytes):
+                        continue
+                    now = time.monotonic_ns()
+                    for msg in decode_frame(raw):
+                        self.on_message(msg, now)
+        except Exception as err:
+            self.error = err
+
+    def send(self, type_name: str, **fields: Any) -> None:
+        """Send one message to the server (as a browser does when a control changes)."""
+        if self._loop is None or self._ws is None:
+            raise RuntimeError("the client is not connected")
+        ws = self._ws
+        fut = asyncio.run_coroutine_threadsafe(ws.send(encode_message(type_name, **fields)), self._loop)
+        fut.result(timeout=5.0)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+
+def image_arrivals(view: LiveView) -> tuple[dict[str, list[int]], Callable[[dict[str, Any], int], None]]:
+    """Per stream, the arrival times (host ns) of image updates, and the client callback that fills them."""
+    uuids = {h._impl.uuid: name for name, h in view.image_handles().items()}
+    arrivals: dict[str, list[int]] = {k: [] for k in IMAGE_STREAMS}
+
+    def on_message(msg: dict[str, Any], now_ns: int) -> None:
+        if msg.get("type") != "GuiUpdateMessage":
+            return
+        stream = uuids.get(str(msg.get("uuid")))
+        if stream is not None and "_data" in (msg.get("updates") or {}):
+            arrivals[stream].append(now_ns)
+
+    return arrivals, on_message
+
+
+def latencies_ms(arrivals: list[int], sends: list[tuple[int, int]]) -> list[float]:
+    """For each arrival (host ns), capture->arrival (ms) of the newest update sent before it."""
+    if not sends:
+        return []
+    send_t = np.array([s[0] for s in sends])
+    capture_t = np.array([s[1] for s in sends])
+    out = []
+    for t in arrivals:
+        i = int(np.searchsorted(send_t, t, side="right")) - 1
+        if i >= 0:
+            out.append((t - capture_t[i]) / 1e6)
+    return out
+
+
+class ExpertDemo:
+    """A task's scripted expert demonstrating in its own simulated world, paced to real time, episode after
+    episode (the scene a person watches while recording): ``rig`` carries the camera, tactile sensor, pose
+    tracker and gripper of that world (``rig.extras["world"]``), as the expert recordings use them."""
+
+    def __init__(self, task: str = "grape", camera_width: int = 848, camera_height: int = 480, seed: int = 0) -> None:
+        from app.cli.commands.record import find_task_and_expert, sim_recording_rig
+        from sim.rig import parse_sim_settings
+        from sim.tasks.env import EnvConfig, TaskEnv
+
+        task_cls, expert_cls = find_task_and_expert(task)
+        self.env = TaskEnv(task_cls(), EnvConfig(render_images=False, tactile_grid=False))
+        settings = parse_sim_settings({"camera_width": camera_width, "camera_height": camera_height})
+        self.expert = expert_cls()
+        self.seed = seed
+        self.episodes = 0
+        #: physics stepped slower than real time by this much in all (s; a loaded machine)
+        self.behind_s = 0.0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.rig = sim_recording_rig(self.env, settings)
+
+    def start(self) -> ExpertDemo:
+        self._thread = threading.Thread(target=self._run, name="expert-demo", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        env, world = self.env, self.env.world
+        while not self._stop.is_set():
+            obs, info = env.reset(seed=self.seed + self.episodes)
+            self.expert.reset(env, obs)
+            wall0, sim0 = time.monotonic(), world.now_ns()
+            done = False
+            while not done and not self._stop.is_set():
+                obs, _r, terminated, truncated, info = env.step(self.expert.act(obs, info))
+                done = bool(terminated or truncated)
+                ahead_s = (world.now_ns() - sim0) / 1e9 - (time.monotonic() - wall0)
+                if ahead_s > 0:
+                    self._stop.wait(ahead_s)
+                elif ahead_s < -0.5:  # cannot keep up: carry on from here
+                    self.behind_s += -ahead_s
+                    wall0, sim0 = time.monotonic(), world.now_ns()
+            self.episodes += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+        for dev in (self.rig.camera, self.rig.tactile, self.rig.pose):
+            if dev is not None:
+                dev.disconnect()
+        self.env.close()
+
+
+def _cpu_s(proc: psutil.Process) -> float:
+    c = proc.cpu_times()
+    return float(c.user + c.system)
+
+
+def _thread_cpu_s(proc: psutil.Process, exclude: set[int]) -> dict[int, float]:
+    """CPU seconds (user + system) of each thread of ``proc`` whose id is not in ``exclude``."""
+    return {t.id: float(t.user_time + t.system_time) for t in proc.threads() if t.id not in exclude}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    proc = psutil.Process()
+    progress(f"scripted expert demonstrating '{args.task}' in real time")
+    demo = ExpertDemo(args.task, args.camera_width, args.camera_height).start()
+    rig = demo.rig
+    try:
+        progress(f"baseline: the demonstration without the live view for {args.baseline_seconds:.0f} s")
+        c0, t0 = _cpu_s(proc), time.monotonic()
+        time.sleep(args.baseline_seconds)
+        base_cpu = (_cpu_s(proc) - c0) / (time.monotonic() - t0)
+
+        before_view = {t.id for t in proc.threads()}  # the simulation's and the main thread
+        view = LiveView(RigOnlyRuntime(rig), LiveViewConfig(port=args.port or 0, use_feats=not args.no_feats))
+        try:
+            arrivals, on_message = image_arrivals(view)
+            client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
+            not_view = before_view | ({client.native_id} if client.native_id else set())
+            time.sleep(args.warmup_seconds)
+            deadline = time.monotonic() + 180.0
+            while "while FEATS loads" in view.force_source.detail and time.monotonic() < deadline:
+                time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
+            for v in arrivals.values():
+                v.clear()
+            progress(f"streaming to one websocket client for {args.seconds:.0f} s")
+            load0 = os.getloadavg()[0]
+            c0, t0 = _cpu_s(proc), time.monotonic()
+            threads0 = _thread_cpu_s(proc, not_view)
+            produced0 = {k: d.sample_count for k, d in (("camera", rig.camera), ("tactile", rig.tactile)) if d}
+            start_ns = time.monotonic_ns()
+            time.sleep(args.seconds)
+            elapsed = time.monotonic() - t0
+            view_cpu = (_cpu_s(proc) - c0) / elapsed
+            threads1 = _thread_cpu_s(proc, not_view)
+            # the view's and viser's threads (new ones count from zero): the streaming cost itself
+            view_threads_cpu = sum(v - threads0.get(k, 0.0) for k, v in threads1.items()) / elapsed
+            end_ns = time.monotonic_ns()
+            produced = {
+                k: (d.sample_count - produced0[k]) / elapsed
+                for k, d in (("camera", rig.camera), ("tactile", rig.tactile))
+                if d
+            }
+            load1 = os.getloadavg()[0]
+            client.close()
+            streams: dict[str, Any] = {}
+            for name in IMAGE_STREAMS:
+                got = [t for t in arrivals[name] if start_ns <= t <= end_ns]
+                sends = [s for s in view.stats[name].sends if s[0] >= start_ns - 1_000_000_000]
+                lat = latencies_ms(got, sends)
+                in_window = [x for x in view.stats[name].sends if start_ns <= x[0] <= end_ns]
+                streams[name] = {
+                    "fps": len(got) / elapsed,
+                    # new images the view had to send (an image equal to the last one is not sent again)
+                    "sent_fps": len(in_window) / elapsed,
+                    "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
+                    "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,
+                    "received": len(got),
+                }
+            force_source = view.force_source.detail
+        finally:
+            view.close()
+    finally:
+        demo.close()
+    fps_ok = all(s["fps"] >= TARGET_FPS for s in streams.values())
+    lat_ok = all(
+        s["p95_latency_ms"] is not None and s["p95_latency_ms"] <= TARGET_P95_LATENCY_MS for s in streams.values()
+    )
+    n_cpu = psutil.cpu_count() or 1
+    load = (load0 + load1) / 2
+    frames_per_s = sum(s["fps"] for s in streams.values())
+    cost = view_cpu - base_cpu
+    return {
+        "bench": "stream",
+        "seconds": args.seconds,
+        "camera_resolution": [args.camera_width, args.camera_height],
+        "force_source": force_source,
+        "streams": streams,
+        "server_cpu_baseline_cores": base_cpu,
+        "server_cpu_streaming_cores": view_cpu,
+        "server_cpu_cost_cores": cost,
+        # CPU of the view's own threads and viser's (encoding, websocket), measured per thread
+        "view_threads_cpu_cores": view_threads_cpu,
+        "server_cpu_ms_per_frame": 1000.0 * view_threads_cpu / frames_per_s if frames_per_s > 0 else None,
+        # frames per second one free core could stream at that cost (the load-independent figure)
+        "frames_per_core_s": frames_per_s / view_threads_cpu if view_threads_cpu > 0 else None,
+        "load_average_1min": load,
+        # the share of a core a runnable thread gets on a machine this loaded (1.0 on an idle machine)
+        "cpu_share_per_thread": n_cpu / max(load, float(n_cpu)),
+        "task": args.task,
+        "produced_fps": produced,
+        "sim_behind_realtime_s": demo.behind_s,
+        "episodes": demo.episodes,
+        "targets": {"fps>=25": fps_ok, "p95_latency_ms<=100": lat_ok},
+        "machine": f"{n_cpu} CPU, {round(psutil.virtual_memory().total / 2**30)} GiB",
+    }

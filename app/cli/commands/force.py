@@ -1,0 +1,191 @@
+"""``farm force``: FEATS force estimation from tactile images, and training the sim-trained estimator.
+
+* ``farm force estimate --image PATH [--weights PATH --norm PATH] [--raw] [--out PNG] --json``: totals
+  ``fx_n``, ``fy_n``, ``fz_n`` (N, normal negative when pressing) and a picture of the three force channels
+  next to the input.
+* ``farm force train --out DIR [--samples N --steps N --eval-samples N] --json``: generate simulated pairs
+  (``sim.tactile.dataset``), train the FEATS network on them, write ``sim_feats.safetensors`` + JSON config,
+  and report held-out errors. The shipped ``farm_core/force/weights/sim_feats.*`` came from the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from app.cli.output import emit, progress
+from farm_core.errors import ConfigurationError, DataError
+
+DEFAULT_SAMPLES = 6000
+DEFAULT_STEPS = 4000
+DEFAULT_EVAL_SAMPLES = 200
+DEFAULT_TIME_LIMIT_S = 1500.0
+TRAIN_SEED = 0
+EVAL_SEED = 12345
+
+
+def register(sub: Any) -> None:
+    parser = sub.add_parser("force", help="FEATS force estimation and the sim-trained estimator")
+    fsub = parser.add_subparsers(dest="force_command", required=True, metavar="ACTION")
+
+    est = fsub.add_parser("estimate", help="estimate the force of one tactile image")
+    est.add_argument("--image", required=True, help="tactile image (PNG/JPEG; 320x240 FEATS crop unless --raw)")
+    est.add_argument("--weights", default=None, help="weights (.safetensors, or FEATS .pt/.pth); default: shipped")
+    est.add_argument("--norm", default=None, help="normalisation (FEATS .npy or JSON); default: next to weights")
+    est.add_argument("--raw", action="store_true", help="the image is a raw sensor frame: apply the FEATS crop")
+    est.add_argument("--out", default=None, help="write a PNG of the input and the three force channels")
+    est.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    est.set_defaults(handler=_estimate)
+
+    tr = fsub.add_parser("train", help="train the FEATS network on simulated tactile data")
+    tr.add_argument("--out", required=True, help="output folder for sim_feats.safetensors and sim_feats.json")
+    tr.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="distinct simulated training samples")
+    tr.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps")
+    tr.add_argument("--batch-size", type=int, default=4)
+    tr.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    tr.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared machine)")
+    tr.add_argument(
+        "--time-limit-s",
+        type=float,
+        default=DEFAULT_TIME_LIMIT_S,
+        help="wall-time budget of the training (the schedule adapts; 0 = steps only)",
+    )
+    tr.add_argument("--seed", type=int, default=TRAIN_SEED)
+    tr.add_argument(
+        "--init", default=None, help="start from these weights (.safetensors with its JSON) instead of scratch"
+    )
+    tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
+    tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    tr.set_defaults(handler=_train)
+
+
+# -- estimate -----------------------------------------------------------------------------------------
+def _read_rgb(path: str) -> npt.NDArray[np.uint8]:
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"cannot read image '{path}' (expected a PNG/JPEG tactile frame)")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
+    from farm_core.force.force_image import force_channels_picture
+    from farm_core.force.preprocess import feats_crop
+
+    image = _read_rgb(args.image)
+    estimator = ForceEstimator.load(args.weights or SIM_WEIGHTS, args.norm)
+    crop = feats_crop(image) if args.raw else image
+    est = estimator.estimate(crop)
+    result: dict[str, Any] = {
+        "image": args.image,
+        "weights": str(args.weights or SIM_WEIGHTS),
+        "fx_n": round(est.fx_n, 4),
+        "fy_n": round(est.fy_n, 4),
+        "fz_n": round(est.fz_n, 4),
+        "max_cell_normal_n": round(float(est.grid_n[2].min()), 4),
+    }
+    if args.out:
+        pic = force_channels_picture(crop, est.grid_n)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(args.out, pic[..., ::-1])
+        result["out"] = args.out
+    emit(result, args.json)
+    return 0
+
+
+# -- train --------------------------------------------------------------------------------------------
+def _draw_fn(seed: int, transform: Any = None) -> Any:
+    """``draw(n)``: n simulated (image, grid) pairs; images passed through ``transform`` when given."""
+    from sim.tactile.dataset import TactileDataGenerator
+
+    gen = TactileDataGenerator(seed=seed)
+
+    def draw(n: int) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
+        samples = [gen.sample() for _ in range(n)]
+        images = [transform(s.image) if transform else s.image for s in samples]
+        return np.stack(images), np.stack([s.grid_n for s in samples])
+
+    return draw
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from farm_core.force.estimator import ForceEstimator, save_checkpoint
+    from farm_core.force.training import TrainConfig, evaluate, normalization_from_grids, train_feats
+
+    if args.samples < args.batch_size or args.steps < 1:
+        raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    progress(f"force train: pilot draw for the normalisation (pid {os.getpid()})")
+    from farm_core.force.preprocess import ContactHighPass
+
+    swap = ContactHighPass()  # sensor-independent input stage, stored in the checkpoint config
+    init_model = None
+    if args.init:
+        init = ForceEstimator.load(args.init, backend="eager")
+        init_model, norm = init.model.float(), init.normalization
+        for p in init_model.parameters():
+            p.requires_grad_(True)
+    else:
+        pilot_imgs, pilot_grids = _draw_fn(args.seed + 1000)(300)
+        norm = normalization_from_grids(pilot_grids)
+        del pilot_imgs
+    extra_cfg = {"lr": args.lr} if args.lr else {}
+    cfg = TrainConfig(
+        **extra_cfg,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        buffer_size=args.samples,
+        threads=args.threads,
+        seed=args.seed,
+        time_limit_s=args.time_limit_s or None,
+    )
+
+    def report(p: dict[str, Any]) -> None:
+        progress(
+            f"step {p['step']:5d} loss {p['loss']:.5f} grid {p['loss_grid']:.5f} fz_rmse {p['fz_rmse_n']:.3f} N "
+            f"lr {p['lr']:.2e} {p['elapsed_s']:.0f} s"
+        )
+
+    model, history = train_feats(_draw_fn(args.seed, swap), norm, cfg, progress=report, model=init_model)
+    history["init"] = str(args.init) if args.init else None
+    estimator = ForceEstimator(model, norm, input_transform=swap)
+    progress(f"force train: evaluating on {args.eval_samples} held-out samples")
+    ev_imgs, ev_grids = _draw_fn(EVAL_SEED)(args.eval_samples)
+    metrics_fp32 = evaluate(estimator, ev_imgs, ev_grids)
+    path = save_checkpoint(
+        model,
+        norm,
+        out / "sim_feats.safetensors",
+        extra={"training": history, "data": {"generator": "sim.tactile.dataset", "seed": args.seed}},
+        input_transform=swap,
+    )
+    # the stored (fp16) weights are what ships: evaluate those
+    stored = ForceEstimator.load(path)
+    metrics = evaluate(stored, ev_imgs, ev_grids)
+    cfg_path = path.with_suffix(".json")
+    data = json.loads(cfg_path.read_text())
+    data["heldout"] = metrics | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
+    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    emit(
+        {
+            "weights": str(path),
+            "config": str(cfg_path),
+            "steps_done": history["steps_done"],
+            "samples_drawn": history["samples_drawn"],
+            "train_seconds": round(history["train_seconds"], 1),
+            "heldout": metrics,
+        },
+        args.json,
+    )
+    return 0

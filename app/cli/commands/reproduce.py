@@ -1,0 +1,93 @@
+"""``farm reproduce``: the paper's experiment in simulation, resumable.
+
+``farm reproduce --profile smoke|paper --out DIR [--json]`` records expert demonstrations of every task
+(plant, grape, screw), builds the four variant datasets per task, trains twelve policies, evaluates each
+on its task, and writes ``results.json``, ``report.md`` (the paper's table with our numbers next to the
+paper's) and ``plots/``. ``paper``: 30 demonstrations per task, the paper's network for 60,000 steps,
+20 rollouts per policy (a GPU job). ``smoke``: two short demonstrations, a few training steps of the tiny
+network, one short rollout — the plumbing in minutes on a CPU, numbers without meaning.
+
+Every stage leaves a marker in ``DIR/stages/``; running the same command again skips finished stages, so
+an interrupted run continues (``--restart`` discards a previous run in DIR). The stages are library calls:
+recording through ``farm record``'s expert recorder, :func:`farm_core.datasets.build.build_dataset`,
+:class:`farm_core.policy.train.Trainer` and ``farm eval``'s :func:`~app.cli.commands.eval.evaluate_checkpoint`.
+See :mod:`farm_core.eval.experiment`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from app.cli.output import emit, progress
+from farm_core.eval.experiment import PROFILES, TASKS, get_profile, reset_experiment, run_experiment
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("reproduce", help="run the paper's experiment in simulation (resumable)")
+    p.add_argument("--profile", required=True, choices=tuple(PROFILES), help="smoke (CPU minutes) or paper (GPU)")
+    p.add_argument("--out", required=True, type=Path, help="experiment folder (created; re-run to resume)")
+    p.add_argument("--tasks", default=None, help=f"comma-separated subset of {','.join(TASKS)}")
+    p.add_argument("--restart", action="store_true", help="discard a previous run in --out and start over")
+    p.add_argument(
+        "--device", default=None, help="torch device for training and evaluation (default: cuda if available)"
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: 1 for smoke, torch's own for paper)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    p.set_defaults(handler=run)
+
+
+class SimBackend:
+    """The simulation side of :func:`~farm_core.eval.experiment.run_experiment`."""
+
+    def __init__(self, device: str | None = None) -> None:
+        self.device = device
+
+    def record(self, task: str, n: int, out_dir: Path, seed: int, max_seconds: float | None) -> dict[str, Any]:
+        from app.cli.commands.record import record_expert
+
+        args = argparse.Namespace(
+            rig="sim",
+            task=task,
+            episodes=n,
+            operator="expert",
+            out=out_dir,
+            seed=seed,
+            seconds=20.0,
+            keep_failed=max_seconds is not None,  # cut demonstrations are kept (they end before the task does)
+            max_seconds=max_seconds,
+            max_attempts=None,
+            no_force=False,
+            no_width=False,
+        )
+        return record_expert(args)
+
+    def evaluate(
+        self, checkpoint: Path, task: str, n: int, seed: int, out_dir: Path, max_duration_s: float | None
+    ) -> dict[str, Any]:
+        from app.cli.commands.eval import evaluate_checkpoint
+
+        result = evaluate_checkpoint(
+            checkpoint, task, n, seed, out=out_dir, max_duration_s=max_duration_s, device=self.device
+        )
+        return result.to_dict()
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides: dict[str, Any] = {}
+    if args.tasks:
+        overrides["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    profile = get_profile(args.profile, **overrides)
+    threads = args.threads if args.threads is not None else (1 if profile.train_preset == "smoke" else None)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, threads))
+    if args.restart:
+        reset_experiment(args.out)
+    result = run_experiment(profile, args.out, SimBackend(args.device), device=args.device, progress=progress)
+    emit(result.to_dict(), args.json)
+    return 0

@@ -1,0 +1,62 @@
+"""``farm serve``: the API, the dashboard and the live view, in ONE process (the runtime owns the rig).
+
+Prints a login URL with a one-time token (``http://HOST:PORT/?token=...``) on standard output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from datetime import timedelta
+from typing import Any
+
+#: how long the printed one-time login token stays valid
+LOGIN_TOKEN_TTL = timedelta(hours=24)
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("serve", help="run the API, dashboard and live view on a rig")
+    p.add_argument("--rig", default=None, help="'sim' or a rig TOML file (default: FARM_RIG or sim)")
+    p.add_argument("--host", default=None, help="bind address (default: FARM_HOST or 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="API port (default: FARM_PORT or 8000)")
+    p.add_argument("--viser-port", type=int, default=None, help="live view port (default: FARM_VISER_PORT)")
+    p.add_argument("--data-dir", default=None, help="data directory (default: FARM_DATA_DIR or ./data)")
+    p.add_argument("--no-login-token", action="store_true", help="do not print a one-time login URL")
+    p.set_defaults(handler=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.config import Settings
+    from app.main import build_lab, create_app
+    from app.services.tokens import create_token
+
+    overrides = {
+        "rig": args.rig,
+        "host": args.host,
+        "port": args.port,
+        "viser_port": args.viser_port,
+        "data_dir": args.data_dir,
+    }
+    settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
+    # the job workers run `python -m app.cli.main ...`; make them see the same settings
+    os.environ["FARM_DATA_DIR"] = str(settings.resolved_data_dir())
+    os.environ["FARM_DATABASE_URL"] = settings.resolved_database_url()
+    lab = build_lab(settings)
+    if not args.no_login_token:
+        from app.db.base import utcnow
+        from app.db.models import TokenKind
+
+        with lab.db.session() as s:
+            secret = create_token(s, "login", kind=TokenKind.login, expires_at=utcnow() + LOGIN_TOKEN_TTL)
+        host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+        sys.stdout.write(f"FARM Lab is starting; open http://{host}:{settings.port}/?token={secret}\n")
+        sys.stdout.flush()
+    app = create_app(settings, lab=lab)
+    try:
+        uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info", access_log=False)
+    finally:
+        lab.db.dispose()
+    return 0

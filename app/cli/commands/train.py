@@ -1,0 +1,88 @@
+"""``farm train``: train a FARM policy variant on a dataset built by ``farm dataset build``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from app.cli.output import emit
+from farm_core.datasets.schema import VARIANTS
+from farm_core.errors import ConfigurationError
+from farm_core.policy.config import PRESETS, policy_config_from_features, train_config_for_preset
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a diffusion policy variant on a dataset (resumes from the latest checkpoint in --out)",
+        description=(
+            "Train the FARM diffusion policy or one of its baselines. Progress on standard error, metrics "
+            "as JSON lines in OUT/metrics.jsonl, checkpoints (safetensors + JSON) in OUT/checkpoints."
+        ),
+    )
+    p.add_argument("--variant", required=True, choices=VARIANTS, help="policy variant (must match the dataset)")
+    p.add_argument("--dataset", required=True, type=Path, help="dataset folder (holds dataset.zarr)")
+    p.add_argument("--out", required=True, type=Path, help="output folder (metrics, checkpoints)")
+    p.add_argument("--preset", default="smoke", choices=PRESETS, help="smoke: tiny network; paper: the paper's")
+    p.add_argument(
+        "--steps", type=int, default=None, help="optimisation steps (preset default: smoke 300, paper 60000)"
+    )
+    p.add_argument("--batch-size", type=int, default=None, help="batch size (preset default: smoke 16, paper 64)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (preset default)")
+    p.add_argument("--save-every", type=int, default=None, help="checkpoint every N steps (preset default)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, help="data-loader worker processes (default 0)")
+    p.add_argument("--mixed-precision", choices=("no", "bf16"), default=None, help="bf16 autocast (default: no)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
+    p.add_argument("--no-resume", action="store_true", help="ignore checkpoints in --out and start from scratch")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    p.set_defaults(handler=run)
+
+
+def _open_dataset(path: Path, n_obs_steps: int, horizon: int) -> Any:
+    from farm_core.datasets.training import WindowDataset
+
+    return WindowDataset(path, obs_horizon=n_obs_steps, action_horizon=horizon)
+
+
+def run(args: argparse.Namespace) -> int:
+    from farm_core.datasets.store import open_dataset
+    from farm_core.policy.train import Trainer
+
+    store = open_dataset(args.dataset)
+    if store.variant != args.variant:
+        raise ConfigurationError(
+            f"dataset {args.dataset} is a '{store.variant}' dataset, not '{args.variant}': "
+            f"pass --variant {store.variant} or build a {args.variant} dataset"
+        )
+    pcfg = policy_config_from_features(args.variant, store.features, args.preset)
+    tcfg = train_config_for_preset(
+        args.preset,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        save_every=args.save_every,
+        seed=args.seed,
+        num_workers=args.workers,
+        mixed_precision=args.mixed_precision,
+    )
+    dataset = _open_dataset(args.dataset, pcfg.n_obs_steps, pcfg.horizon)
+    trainer = Trainer(
+        pcfg, tcfg, dataset, args.out, device=args.device, resume=not args.no_resume, dataset_path=str(args.dataset)
+    )
+    if trainer.resumed_from is not None:
+        sys.stderr.write(f"resuming from {trainer.resumed_from} (step {trainer.step})\n")
+    result = trainer.run(progress=not args.no_progress)
+    out = {"variant": args.variant, "preset": args.preset, "dataset": str(args.dataset), **result.to_dict()}
+    out["resumed_from"] = str(trainer.resumed_from) if trainer.resumed_from else None
+    out["batch_size"] = tcfg.batch_size
+    (Path(args.out) / "train_result.json").write_text(json.dumps(out, indent=2))
+    emit(out, args.json)
+    return 0

@@ -1,0 +1,1 @@
+"""Server-side services: the lab runtime that owns the rig, job workers, tokens, metrics."""

@@ -1,0 +1,24 @@
+"""Evaluation: rollouts with automatic success detection, success rates with Wilson intervals,
+Wasserstein-1 force matching with equal-mass weights, ECDF and force-trace plots."""
+
+from farm_core.eval.records import RolloutRecord, load_record, save_record
+from farm_core.eval.rollouts import EvalSummary, RolloutConfig, TaskEnv, run_rollout, run_rollouts, summarize
+from farm_core.eval.stats import success_rate, wilson_interval
+from farm_core.eval.wasserstein import equal_mass_samples, w1_equal_mass, weighted_ecdf
+
+__all__ = [
+    "EvalSummary",
+    "RolloutConfig",
+    "RolloutRecord",
+    "TaskEnv",
+    "equal_mass_samples",
+    "load_record",
+    "run_rollout",
+    "run_rollouts",
+    "save_record",
+    "success_rate",
+    "summarize",
+    "w1_equal_mass",
+    "weighted_ecdf",
+    "wilson_interval",
+]

@@ -1,0 +1,260 @@
+"""FEATS-compatible force estimation: tactile frame -> 3x24x32 force grid (N per cell) and totals (N).
+
+Weights: our safetensors checkpoint with its JSON config (``<name>.safetensors`` + ``<name>.json``, the
+JSON holding the normalisation), or a FEATS state dict (``.pt``/``.pth``, loaded with
+``torch.load(weights_only=True)``) together with a FEATS ``.npy`` normalisation file.
+Sign convention (FEATS): channels (shear x, shear y, normal z); normal z is negative when pressing.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from farm_core.errors import DataError
+from farm_core.force.network import FeatsUNet, check_state_dict
+from farm_core.force.normalization import ForceNormalization, load_normalization
+from farm_core.force.preprocess import (
+    BackgroundSwap,
+    ContactHighPass,
+    ImageU8,
+    check_crop,
+    feats_crop,
+    to_input_tensor,
+)
+
+InputTransform = BackgroundSwap | ContactHighPass
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+#: the sim-trained estimator shipped with the repository (``farm force train`` reproduces it)
+SIM_WEIGHTS = WEIGHTS_DIR / "sim_feats.safetensors"
+CHECKPOINT_FORMAT = "farm-feats-v1"
+
+
+@dataclass(frozen=True)
+class ForceEstimate:
+    """One estimate: ``grid_n`` 3x24x32 float32 (shear x, shear y, normal z; N per cell, normal negative
+    when pressing) and ``total_n`` (fx, fy, fz) float64 N, the grid sums."""
+
+    grid_n: npt.NDArray[np.float32]
+    total_n: npt.NDArray[np.float64]
+
+    @property
+    def fx_n(self) -> float:
+        return float(self.total_n[0])
+
+    @property
+    def fy_n(self) -> float:
+        return float(self.total_n[1])
+
+    @property
+    def fz_n(self) -> float:
+        return float(self.total_n[2])
+
+
+def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """Read a state dict from ``.safetensors`` or a FEATS ``.pt``/``.pth`` (weights only, no pickle code),
+    as float32, and check it has the FEATS layout."""
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"weights file '{p}' does not exist (a .safetensors or a FEATS .pt/.pth state dict)")
+    if p.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            state = load_file(str(p))
+        except Exception as err:  # safetensors raises its own error types
+            raise DataError(f"'{p}' is not a readable safetensors file: {err}") from err
+    elif p.suffix in (".pt", ".pth"):
+        try:
+            obj = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises UnpicklingError/RuntimeError for foreign content
+            raise DataError(f"'{p}' is not a weights-only torch state dict: {err}") from err
+        if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
+            obj = obj["state_dict"]
+        if not isinstance(obj, Mapping):
+            raise DataError(f"'{p}' holds {type(obj).__name__}, expected a state dict (name -> tensor)")
+        state = {str(k): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+    else:
+        raise DataError(f"weights '{p}': unknown format '{p.suffix}' (use .safetensors, .pt or .pth)")
+    check_state_dict(state, str(p))
+    return {k: v.float() for k, v in state.items()}
+
+
+def checkpoint_config_path(weights: str | Path) -> Path:
+    """The JSON config that sits next to a safetensors checkpoint (same stem, ``.json``)."""
+    return Path(weights).with_suffix(".json")
+
+
+def load_input_transform(weights: str | Path) -> InputTransform | None:
+    """The input stage named by a checkpoint's JSON config (``"input_transform": {"background_swap":
+    {"reference": PNG next to the weights, "sigma_px": ..}}``), or None (FEATS: raw crops)."""
+    cfg_path = checkpoint_config_path(weights)
+    if Path(weights).suffix != ".safetensors" or not cfg_path.is_file():
+        return None
+    cfg = json.loads(cfg_path.read_text())
+    hp = (cfg.get("input_transform") or {}).get("contact_highpass")
+    if hp is not None:
+        return ContactHighPass(**hp)
+    spec = (cfg.get("input_transform") or {}).get("background_swap")
+    if not spec:
+        return None
+    ref_path = cfg_path.parent / str(spec["reference"])
+    bgr = cv2.imread(str(ref_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"{cfg_path}: background reference '{ref_path}' is missing or unreadable (a 320x240 PNG)")
+    return BackgroundSwap(np.ascontiguousarray(bgr[..., ::-1]), float(spec.get("sigma_px", 24.0)))
+
+
+def save_checkpoint(
+    model: FeatsUNet,
+    norm: ForceNormalization,
+    path: str | Path,
+    extra: Mapping[str, Any] | None = None,
+    half: bool = True,
+    background_reference: ImageU8 | None = None,
+    background_sigma_px: float = 24.0,
+    input_transform: ContactHighPass | None = None,
+) -> Path:
+    """Write ``path`` (.safetensors, fp16 when ``half``) and its JSON config with the normalisation; with
+    ``background_reference`` (240x320x3 RGB) also ``<stem>.background.png`` and a background-swap input
+    stage in the config."""
+    from safetensors.torch import save_file
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    dtype = torch.float16 if half else torch.float32
+    state = {k: v.detach().to("cpu", dtype).contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(p), metadata={"format": CHECKPOINT_FORMAT})
+    config = {"format": CHECKPOINT_FORMAT, "architecture": "feats-unet", "normalization": norm.to_dict()}
+    if background_reference is not None:
+        ref_name = p.with_suffix(".background.png").name
+        cv2.imwrite(str(p.parent / ref_name), np.ascontiguousarray(check_crop(background_reference)[..., ::-1]))
+        config["input_transform"] = {"background_swap": {"reference": ref_name, "sigma_px": background_sigma_px}}
+    if input_transform is not None:
+        config["input_transform"] = {"contact_highpass": input_transform.to_dict()}
+    config |= dict(extra or {})
+    checkpoint_config_path(p).write_text(json.dumps(config, indent=2) + "\n")
+    return p
+
+
+#: inference backends: "eager" (NCHW fp32), "channels_last" (NHWC fp32), "jit" (traced, frozen and
+#: optimised for inference: oneDNN conv+ReLU fusion, pre-packed weights; NHWC fp32), "bf16" (NHWC bfloat16
+#: weights and activations, fp32 output), "compile" (torch.compile, inductor)
+BACKENDS = ("eager", "channels_last", "jit", "bf16", "compile")
+DEFAULT_BACKEND = "jit"
+
+
+class ForceEstimator:
+    """FEATS force estimation on CPU or CUDA.
+
+    ``estimate(frame)`` takes a 240x320x3 uint8 RGB crop (``raw=True``: a raw sensor frame, FEATS
+    preprocessing applied); ``estimate_batch(frames)`` a sequence of them. ``backend`` picks how the
+    network runs (:data:`BACKENDS`); every backend stays within 1% of the eager fp32 computation (measured
+    by ``farm bench feats``).
+    """
+
+    def __init__(
+        self,
+        model: FeatsUNet,
+        normalization: ForceNormalization,
+        device: str | torch.device = "cpu",
+        backend: str = DEFAULT_BACKEND,
+        input_transform: InputTransform | None = None,
+    ) -> None:
+        if backend not in BACKENDS:
+            raise DataError(f"unknown FEATS backend '{backend}' (choose one of {', '.join(BACKENDS)})")
+        self.device = torch.device(device)
+        self.backend = backend
+        self.channels_last = backend != "eager"
+        self.model = model.eval().to(self.device)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.normalization = normalization
+        self.input_transform = input_transform
+        self._runner: Any = None
+        self._input_dtype = torch.float32
+
+    def _get_runner(self, x: torch.Tensor) -> Any:
+        if self._runner is not None:
+            return self._runner
+        if self.backend in ("eager", "channels_last"):
+            self._runner = self.model
+        elif self.backend == "bf16":
+            self._runner = self.model.to(torch.bfloat16)
+            self._input_dtype = torch.bfloat16
+        elif self.backend == "jit":
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # jit.trace is deprecated in favour of torch.compile/export
+                traced = torch.jit.trace(self.model, x, check_trace=False)
+                frozen = torch.jit.freeze(traced)
+                self._runner = torch.jit.optimize_for_inference(frozen) if self.device.type == "cpu" else frozen
+        else:  # compile
+            self._runner = torch.compile(self.model, dynamic=False)
+        return self._runner
+
+    def network(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw (normalised) network output N x 3 x 24 x 32 float32 for input N x 3 x 240 x 320."""
+        with torch.inference_mode():
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            runner = self._get_runner(x)
+            return runner(x.to(self._input_dtype)).float()
+
+    @classmethod
+    def load(
+        cls,
+        weights: str | Path = SIM_WEIGHTS,
+        norm: str | Path | None = None,
+        device: str | torch.device = "cpu",
+        backend: str = DEFAULT_BACKEND,
+    ) -> ForceEstimator:
+        """Load weights (.safetensors with its JSON config, or a FEATS .pt/.pth) and a normalisation file
+        (required for .pt/.pth; for .safetensors the config next to it is used unless ``norm`` is given)."""
+        state = load_state_dict(weights)
+        if norm is not None:
+            normalization = load_normalization(norm)
+        else:
+            cfg = checkpoint_config_path(weights)
+            if Path(weights).suffix != ".safetensors" or not cfg.is_file():
+                raise DataError(
+                    f"no normalisation for '{weights}': pass norm= (a FEATS .npy or JSON with grid_x/grid_y/grid_z)"
+                    f" or put the checkpoint config at '{cfg}'"
+                )
+            normalization = load_normalization(cfg)
+        model = FeatsUNet()
+        model.load_state_dict(state, strict=True)
+        return cls(model, normalization, device=device, backend=backend, input_transform=load_input_transform(weights))
+
+    def _prepare(self, frames: Sequence[ImageU8], raw: bool) -> torch.Tensor:
+        crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
+        if self.input_transform is not None:
+            crops = [self.input_transform(c) for c in crops]
+        return to_input_tensor(crops, channels_last=self.channels_last).to(self.device)
+
+    def grids(self, x: torch.Tensor) -> torch.Tensor:
+        """Network input N x 3 x 240 x 320 -> force grids N x 3 x 24 x 32 (N per cell)."""
+        return self.normalization.unnormalize(self.network(x))
+
+    def estimate_batch(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ForceEstimate]:
+        """Estimates for a batch of frames (one forward pass)."""
+        if len(frames) == 0:
+            return []
+        g = self.grids(self._prepare(frames, raw)).cpu().numpy().astype(np.float32)
+        totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
+        return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
+
+    def estimate(self, frame: ImageU8, raw: bool = False) -> ForceEstimate:
+        """Estimate for one frame (240x320x3 uint8 RGB crop; ``raw=True`` for a raw sensor frame)."""
+        return self.estimate_batch([frame], raw=raw)[0]

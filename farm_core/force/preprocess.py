@@ -1,0 +1,140 @@
+"""FEATS input preprocessing.
+
+A raw GelSight Mini frame is resized to 895x672, 1/7 of each side is cropped (96 rows, 127 columns), the
+last column is dropped (640x480) and the result resized to 320x240; the network input is that RGB crop
+divided by 255 (no mean/std, no background subtraction). Frames that are already the 320x240 crop (the
+device layer's :class:`~farm_core.devices.samples.TactileFrame` images, simulated frames) skip the
+geometric part.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from farm_core.errors import DataError
+
+RAW_RESIZE_WH = (895, 672)
+CROP_FRACTION = 1.0 / 7.0
+CROP_WH = (320, 240)
+ImageU8 = npt.NDArray[np.uint8]
+
+
+def feats_crop(raw: ImageU8, bgr: bool = False) -> ImageU8:
+    """Raw sensor frame (HxWx3 uint8, any size) -> the FEATS 240x320x3 uint8 RGB crop.
+
+    ``bgr``: the raw frame is in OpenCV's BGR order (as ``cv2.VideoCapture`` delivers it).
+    """
+    if raw.ndim != 3 or raw.shape[2] != 3 or raw.dtype != np.uint8:
+        raise DataError(f"raw GelSight frame must be HxWx3 uint8, got shape {raw.shape} dtype {raw.dtype}")
+    img = cv2.resize(raw, RAW_RESIZE_WH)
+    border_rows = int(img.shape[0] * CROP_FRACTION)  # 96
+    border_cols = int(np.floor(img.shape[1] * CROP_FRACTION))  # 127
+    img = img[border_rows : img.shape[0] - border_rows, border_cols : img.shape[1] - border_cols]
+    img = img[:, :-1]  # 640x480
+    img = cv2.resize(img, CROP_WH)
+    if bgr:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(img)
+
+
+def check_crop(frame: npt.NDArray[np.generic], what: str = "tactile frame") -> ImageU8:
+    """Return ``frame`` if it is a 240x320x3 uint8 RGB crop, else raise :class:`DataError` saying so."""
+    if frame.shape != (CROP_WH[1], CROP_WH[0], 3) or frame.dtype != np.uint8:
+        raise DataError(
+            f"{what} has shape {frame.shape} dtype {frame.dtype}; expected 240x320x3 uint8 RGB (the FEATS crop). "
+            "For a raw GelSight Mini frame use raw=True (or feats_crop) to apply the FEATS preprocessing"
+        )
+    return frame  # type: ignore[return-value]
+
+
+def to_input_tensor(frames: Sequence[ImageU8] | ImageU8, channels_last: bool = False) -> torch.Tensor:
+    """240x320x3 uint8 RGB crop(s) -> N x 3 x 240 x 320 float32 in [0, 1] (FEATS network input)."""
+    arr = np.asarray(frames)
+    if arr.ndim == 3:
+        arr = arr[None]
+    if arr.ndim != 4:
+        raise DataError(f"expected a 240x320x3 uint8 RGB frame or a batch Nx240x320x3, got shape {arr.shape}")
+    for i in range(arr.shape[0]):
+        check_crop(arr[i], f"frame {i}")
+    t = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float().div_(255.0)
+    if channels_last:
+        return t.contiguous(memory_format=torch.channels_last)
+    return t.contiguous()
+
+
+class BackgroundSwap:
+    """Replace a frame's low-frequency colour field (illumination, gel tint: what differs most between
+    GelSight sensors) with a reference sensor's, keeping the high-frequency content (markers, contact
+    edges, texture): ``out = frame - lowpass(frame) + lowpass(reference)``.
+
+    An optional input stage of a checkpoint trained on one sensor's look (the sim-trained estimator);
+    FEATS checkpoints do not use it (FEATS: no background subtraction). The low-pass is a Gaussian of
+    ``sigma_px`` computed at 1/4 resolution.
+    """
+
+    def __init__(self, reference_rgb: ImageU8, sigma_px: float = 24.0) -> None:
+        check_crop(np.asarray(reference_rgb), "background reference")
+        self.sigma_px = float(sigma_px)
+        self.reference_lowpass = self.lowpass(reference_rgb)
+
+    def lowpass(self, frame: ImageU8) -> npt.NDArray[np.float32]:
+        """240x320x3 float32 low-frequency part of ``frame``."""
+        small = cv2.resize(np.asarray(frame, dtype=np.float32), (80, 60), interpolation=cv2.INTER_AREA)
+        small = cv2.GaussianBlur(small, (0, 0), self.sigma_px / 4.0, borderType=cv2.BORDER_REFLECT)
+        return np.asarray(cv2.resize(small, CROP_WH, interpolation=cv2.INTER_LINEAR), dtype=np.float32)
+
+    def __call__(self, frame: ImageU8) -> ImageU8:
+        """The frame with the reference's low-frequency field (240x320x3 uint8 RGB)."""
+        f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
+        out = f - self.lowpass(frame) + self.reference_lowpass
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+class ContactHighPass:
+    """Sensor-independent input stage: the marker-free high-frequency part of the gel image.
+
+    Marker dots (pixels darker than ``dot_ratio`` x the local brightness, grown by ``dot_grow_px``) are
+    filled from their surroundings (normalised convolution), the low-frequency field (Gaussian of
+    ``sigma_px``: illumination, gel tint, background shading) is subtracted, and the rest is amplified by
+    ``gain`` around mid-grey: ``out = 128 + gain * (gel - lowpass(gel))``. What remains is what contact
+    adds (shading at the indentation's slopes, object texture), so an estimator trained on one sensor's
+    look reads another's. Marker motion is removed with the markers, so shear is not observable through
+    this stage.
+    """
+
+    def __init__(self, sigma_px: float = 12.0, gain: float = 3.0, dot_ratio: float = 0.85, dot_grow_px: int = 4):
+        self.sigma_px = float(sigma_px)
+        self.gain = float(gain)
+        self.dot_ratio = float(dot_ratio)
+        self.dot_grow_px = int(dot_grow_px)
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dot_grow_px + 1, 2 * dot_grow_px + 1))
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "sigma_px": self.sigma_px,
+            "gain": self.gain,
+            "dot_ratio": self.dot_ratio,
+            "dot_grow_px": self.dot_grow_px,
+        }
+
+    def _blur(self, img: npt.NDArray[np.float32], sigma: float) -> npt.NDArray[np.float32]:
+        small = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+        small = cv2.GaussianBlur(small, (0, 0), sigma / 2.0, borderType=cv2.BORDER_REFLECT)
+        return np.asarray(cv2.resize(small, CROP_WH, interpolation=cv2.INTER_LINEAR), dtype=np.float32)
+
+    def __call__(self, frame: ImageU8) -> ImageU8:
+        """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches)."""
+        f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
+        gray = f.mean(axis=2)
+        local = self._blur(gray, 24.0)
+        dots = cv2.dilate((gray < self.dot_ratio * local).astype(np.uint8), self._kernel)
+        keep = (1.0 - dots.astype(np.float32))[..., None]
+        filled = self._blur(f * keep, 6.0) / np.maximum(self._blur(np.repeat(keep, 3, axis=2), 6.0), 1e-3)
+        gel = np.where(keep > 0, f, filled)
+        hp = gel - self._blur(gel, self.sigma_px)
+        return np.clip(128.0 + self.gain * hp + 0.5, 0, 255).astype(np.uint8)

@@ -1,0 +1,87 @@
+"""``farm reproduce``'s pipeline resumes after an interruption: finished stages are skipped, the rest run."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+import farm_core.policy.train  # noqa: F401  (before any MuJoCo render: see preload_policy_stack)
+from farm_core.errors import ConfigurationError
+from farm_core.eval.experiment import get_profile, run_experiment
+
+#: one task, two variants, one 1.2 s demonstration, two training steps, one 0.2 s rollout
+TINY = replace(
+    get_profile("smoke"),
+    name="tiny",
+    tasks=("grape",),
+    variants=("farm", "vision-only"),
+    demos_per_task=1,
+    demo_max_s=1.2,
+    train_steps=2,
+    train_batch_size=4,
+    rollouts=1,
+    rollout_max_s=0.2,
+)
+
+
+class Interrupt(KeyboardInterrupt):
+    pass
+
+
+def test_reproduce_resumes_after_interruption(tmp_path: Path) -> None:
+    from app.cli.commands.reproduce import SimBackend
+
+    torch.set_num_threads(1)
+    out = tmp_path / "exp"
+    backend = SimBackend(device="cpu")
+    seen: list[tuple[str, str]] = []
+
+    def interrupt_after_first_training(name: str, status: str) -> None:
+        seen.append((name, status))
+        if name == "train/grape/farm":
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_experiment(TINY, out, backend, device="cpu", on_stage=interrupt_after_first_training)
+    first = ["record/grape", "build/grape/farm", "train/grape/farm"]
+    assert seen == [(n, "ran") for n in first]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [n for n, s in manifest["stages"].items() if s["status"] == "done"] == first
+    assert not (out / "results.json").exists()
+    markers = {n: (out / "stages" / f"{n.replace('/', '__')}.json").stat().st_mtime_ns for n in first}
+    # leftovers of a stage that was under way when the run stopped are discarded on resume
+    partial = out / "eval" / "grape" / "farm"
+    partial.mkdir(parents=True)
+    (partial / "half-written.json").write_text("{")
+
+    res = run_experiment(TINY, out, backend, device="cpu")
+    assert res.skipped == first
+    assert res.ran == [
+        "eval/grape/farm",
+        "build/grape/vision-only",
+        "train/grape/vision-only",
+        "eval/grape/vision-only",
+    ]
+    assert not (partial / "half-written.json").exists()
+    for n, mtime in markers.items():
+        assert (out / "stages" / f"{n.replace('/', '__')}.json").stat().st_mtime_ns == mtime, n
+    doc = json.loads((out / "results.json").read_text())
+    assert [(r["task"], r["variant"]) for r in doc["results"]] == [("grape", "farm"), ("grape", "vision-only")]
+    for r in doc["results"]:
+        assert set(r) >= {"task", "variant", "success_rate", "ci95", "w1_n"}
+        assert r["success_rate"] in (0.0, 1.0) and len(r["ci95"]) == 2
+    assert doc["results"][0]["w1_n"] is not None  # W1 against the recorded demonstration's force
+    report = (out / "report.md").read_text()
+    assert "| grape |" in report and "(95)" in report and "(0)" in report  # the paper's numbers beside ours
+    assert (out / "plots" / "success_rates.png").stat().st_size > 0
+
+    again = run_experiment(TINY, out, backend, device="cpu")
+    assert again.ran == [] and len(again.skipped) == 7
+    assert again.results == res.results
+
+    with pytest.raises(ConfigurationError, match="another profile"):
+        run_experiment(replace(TINY, rollouts=2), out, backend, device="cpu")

@@ -1,0 +1,118 @@
+"""FEATS preprocessing and output normalisation (with the real FEATS normalisation file)."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from farm_core.errors import DataError
+from farm_core.force.normalization import ForceNormalization, load_normalization
+from farm_core.force.preprocess import check_crop, feats_crop, to_input_tensor
+
+
+def test_feats_crop_geometry() -> None:
+    # a raw frame already at 895x672 whose pixels encode their own row/column
+    rows, cols = np.mgrid[0:672, 0:895]
+    raw = np.stack([rows % 256, cols % 256, (cols // 256) * 60], axis=-1).astype(np.uint8)
+    crop = feats_crop(raw)
+    assert crop.shape == (240, 320, 3) and crop.dtype == np.uint8
+    # 96 rows and 127 columns cropped from each side, last column dropped -> 480x640 from (96, 127)
+    expected = cv2.resize(raw[96 : 672 - 96, 127 : 895 - 127][:, :-1], (320, 240))
+    assert np.array_equal(crop, expected)
+    assert raw[96 : 672 - 96, 127 : 895 - 127][:, :-1].shape == (480, 640, 3)
+
+
+def test_feats_crop_converts_bgr() -> None:
+    raw = np.zeros((480, 640, 3), np.uint8)
+    raw[..., 0] = 200  # blue in BGR
+    assert feats_crop(raw, bgr=True)[..., 2].min() == 200
+
+
+def test_wrong_size_frame_says_what_is_expected() -> None:
+    with pytest.raises(DataError, match=r"expected 240x320x3 uint8 RGB"):
+        check_crop(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(DataError, match="expected a 240x320x3"):
+        to_input_tensor(np.zeros((240, 320), np.uint8))
+
+
+def test_input_tensor_is_rgb_over_255() -> None:
+    f = np.zeros((240, 320, 3), np.uint8)
+    f[..., 1] = 255
+    t = to_input_tensor(f, channels_last=True)
+    assert t.shape == (1, 3, 240, 320)
+    assert float(t[0, 1].min()) == 1.0 and float(t[0, 0].max()) == 0.0
+    assert t.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_feats_normalisation_file_loads(gelsight_fixtures: Path) -> None:
+    norm = load_normalization(gelsight_fixtures / "normalization_08042025_122519.npy")
+    raw = np.load(gelsight_fixtures / "normalization_08042025_122519.npy", allow_pickle=True).item()
+    assert norm.grid_min[2] == pytest.approx(raw["grid_z"]["min"]) == pytest.approx(-0.8630226, abs=1e-6)
+    assert norm.grid_max[0] == pytest.approx(raw["grid_x"]["max"])
+    # FEATS un-normalisation: shear from [-1, 1], normal from [0, 1]
+    out = np.zeros((3, 24, 32))
+    out[0], out[1], out[2] = -1.0, 1.0, 0.0
+    g = norm.unnormalize(out)
+    assert g[0, 0, 0] == pytest.approx(raw["grid_x"]["min"])
+    assert g[1, 0, 0] == pytest.approx(raw["grid_y"]["max"])
+    assert g[2, 0, 0] == pytest.approx(raw["grid_z"]["min"])
+    assert norm.unnormalize(np.ones((3, 1, 1)))[2, 0, 0] == pytest.approx(raw["grid_z"]["max"])
+    grid = np.random.default_rng(0).normal(0, 0.1, (3, 24, 32))
+    assert np.allclose(norm.unnormalize(norm.normalize(grid)), grid)
+    tg = torch.from_numpy(grid)
+    assert torch.allclose(norm.unnormalize(norm.normalize(tg)), tg)
+
+
+def test_feats_sample_grid_is_zero(gelsight_fixtures: Path) -> None:
+    sample = np.load(gelsight_fixtures / "nocontact_train_sensor.npy", allow_pickle=True).item()
+    assert sample["gs_img"].shape == (240, 320, 3)
+    assert float(np.abs(sample["grid_z"]).max()) == 0.0
+
+
+def test_normalisation_missing_keys_fail(tmp_path: Path) -> None:
+    bad = tmp_path / "norm.npy"
+    np.save(bad, np.array({"grid_x": {"min": -1, "max": 1}, "grid_y": {"min": -1, "max": 1}}, dtype=object))
+    with pytest.raises(DataError, match=r"lacks grid_z.*expected keys grid_x, grid_y, grid_z"):
+        load_normalization(bad)
+    js = tmp_path / "n.json"
+    js.write_text(json.dumps({"grid_x": {"min": 0}, "grid_y": {}, "grid_z": {}}))
+    with pytest.raises(DataError, match="'min' and 'max'"):
+        load_normalization(js)
+    with pytest.raises(DataError, match="does not exist"):
+        load_normalization(tmp_path / "missing.npy")
+    pk = tmp_path / "list.npy"
+    with open(pk, "wb") as fh:
+        pickle.dump([1, 2], fh)
+    with pytest.raises(DataError):
+        load_normalization(pk)
+
+
+def test_json_round_trip(tmp_path: Path) -> None:
+    norm = ForceNormalization((-0.1, -0.2, -0.5), (0.1, 0.2, 0.0))
+    norm.save_json(tmp_path / "n.json")
+    back = load_normalization(tmp_path / "n.json")
+    assert back.grid_min == norm.grid_min and back.grid_max == norm.grid_max
+    with pytest.raises(DataError, match="min < max"):
+        ForceNormalization((0.0, 0.0, 0.0), (0.0, 1.0, 1.0))
+
+
+def test_contact_highpass_flattens_the_gel_and_keeps_contact(gelsight_fixtures: Path) -> None:
+    from farm_core.force.preprocess import ContactHighPass
+    from sim.tactile.dataset import cuboid_press
+    from sim.tactile.render import GelSightRenderer
+
+    hp = ContactHighPass()
+    none = cv2.imread(str(gelsight_fixtures / "nocontact_rgb.png"))[..., ::-1].copy()
+    flat = hp(none).astype(float)
+    assert flat.shape == (240, 320, 3) and abs(flat.mean() - 128) < 3 and flat.std() < 12
+    depth, _ = cuboid_press(normal_force_n=10.0)
+    pressed = hp(GelSightRenderer()(__import__("sim.contact").contact.GelContact(depth, np.zeros((3, 24, 32)))))
+    d = np.abs(pressed.astype(float) - 128).mean(axis=2)
+    edge = (depth > 1e-6) & (cv2.dilate((depth > 1e-6).astype(np.uint8), np.ones((5, 5))) > 0)
+    assert d[edge].mean() > d[depth <= 0].mean()

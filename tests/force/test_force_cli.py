@@ -1,0 +1,92 @@
+"""`farm force estimate`, `farm force train` and `farm bench feats` through the CLI entry point."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+
+from app.bench import feats as feats_bench
+from app.cli.main import main
+from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
+
+
+def _last_json(out: str) -> dict:
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_estimate_prints_totals_and_writes_picture(
+    gelsight_fixtures: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    png = tmp_path / "force.png"
+    rc = main(
+        ["force", "estimate", "--image", str(gelsight_fixtures / "cuboid_10-2-284.png"), "--out", str(png), "--json"]
+    )
+    assert rc == 0
+    res = _last_json(capsys.readouterr().out)
+    assert set(res) >= {"fx_n", "fy_n", "fz_n"} and res["fz_n"] < -1.0
+    pic = cv2.imread(str(png))
+    assert pic is not None and pic.shape == (240, 1280, 3)
+
+
+def test_estimate_with_feats_norm_and_bad_weights(
+    gelsight_fixtures: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"not a checkpoint")
+    rc = main(
+        [
+            "force",
+            "estimate",
+            "--image",
+            str(gelsight_fixtures / "nocontact_rgb.png"),
+            "--weights",
+            str(bad),
+            "--norm",
+            str(gelsight_fixtures / "normalization_08042025_122519.npy"),
+            "--json",
+        ]
+    )
+    assert rc == 2
+    assert "weights-only torch state dict" in capsys.readouterr().err
+
+
+def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(
+        [
+            "force",
+            "train",
+            "--out",
+            str(tmp_path),
+            "--samples",
+            "4",
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--eval-samples",
+            "2",
+            "--time-limit-s",
+            "0",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    res = _last_json(capsys.readouterr().out)
+    assert res["steps_done"] == 2 and "fz_mae_n" in res["heldout"] and "cell_rmse_n" in res["heldout"]
+    cfg = json.loads((tmp_path / "sim_feats.json").read_text())
+    assert set(cfg["normalization"]) == {"grid_x", "grid_y", "grid_z"}
+    ForceEstimator.load(tmp_path / "sim_feats.safetensors", backend="eager")
+
+
+def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:
+    ns = argparse.Namespace(
+        threads=2, iters=2, warmup=1, weights=str(SIM_WEIGHTS), backends="eager,jit", fixtures=str(gelsight_fixtures)
+    )
+    res = feats_bench.run(ns)
+    assert res["cpu"]["eager"]["max_rel_dev"] == 0.0
+    assert res["cpu"]["jit"]["within_1pct"] is True
+    assert res["ms_per_frame"] > 0 and res["fastest_within_1pct"] in ("eager", "jit")

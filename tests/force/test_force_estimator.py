@@ -1,0 +1,92 @@
+"""The shipped sim-trained FEATS estimator: held-out accuracy, real frames, batches, backends, the pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from farm_core.devices.samples import TactileFrame
+from farm_core.errors import DataError
+from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
+from farm_core.force.pipeline import TactileForcePipeline
+from sim.contact import GelContact
+from sim.gel_pad import grid_from_depth
+from sim.tactile.dataset import TactileDataGenerator, cuboid_press
+from sim.tactile.render import default_renderer
+
+#: a small fresh held-out set (seed never used by `farm force train`) must meet the 0.3 N target with a
+#: margin for its size
+HELDOUT_SEED = 4242
+HELDOUT_SAMPLES = 16
+HELDOUT_FZ_MAE_N = 0.45
+
+
+@pytest.fixture(scope="module")
+def estimator() -> ForceEstimator:
+    return ForceEstimator.load(SIM_WEIGHTS)
+
+
+def _rgb(path: Path) -> np.ndarray:
+    return np.ascontiguousarray(cv2.imread(str(path))[..., ::-1])
+
+
+def test_shipped_weights_meet_heldout_accuracy(estimator: ForceEstimator) -> None:
+    gen = TactileDataGenerator(seed=HELDOUT_SEED)
+    samples = [gen.sample() for _ in range(HELDOUT_SAMPLES)]
+    est = estimator.estimate_batch([s.image for s in samples])
+    err = np.array([abs(e.fz_n - s.total_n[2]) for e, s in zip(est, samples, strict=True)])
+    assert float(err.mean()) <= HELDOUT_FZ_MAE_N, f"held-out |fz| MAE {err.mean():.3f} N, errors {np.round(err, 2)}"
+    assert all(e.grid_n.shape == (3, 24, 32) for e in est)
+    assert all(np.allclose(e.total_n, e.grid_n.reshape(3, -1).sum(1), atol=1e-3) for e in est)
+
+
+def test_real_frames_are_plausible(estimator: ForceEstimator, gelsight_fixtures: Path) -> None:
+    none = estimator.estimate(_rgb(gelsight_fixtures / "nocontact_rgb.png"))
+    press = estimator.estimate(_rgb(gelsight_fixtures / "cuboid_10-2-284.png"))
+    assert abs(none.fz_n) <= 0.2, none.total_n
+    assert press.fz_n < -1.0, press.total_n
+
+
+def test_batch_equals_single_and_raw_path(estimator: ForceEstimator, gelsight_fixtures: Path) -> None:
+    frames = [_rgb(gelsight_fixtures / n) for n in ("nocontact_rgb.png", "cuboid_10-2-284.png")]
+    batch = estimator.estimate_batch(frames)
+    for f, b in zip(frames, batch, strict=True):
+        assert np.allclose(estimator.estimate(f).grid_n, b.grid_n, atol=1e-4)
+    raw = np.zeros((672, 895, 3), np.uint8)  # a raw frame whose FEATS crop is the fixture frame
+    raw[96:576, 127:767] = cv2.resize(frames[1], (640, 480), interpolation=cv2.INTER_LINEAR)
+    via_raw = estimator.estimate(raw, raw=True)
+    assert abs(via_raw.fz_n - batch[1].fz_n) < 0.25 * abs(batch[1].fz_n)
+    with pytest.raises(DataError, match="expected 240x320x3"):
+        estimator.estimate(raw)
+
+
+def test_backends_stay_within_one_percent(gelsight_fixtures: Path) -> None:
+    frames = [_rgb(gelsight_fixtures / "cuboid_10-2-284.png"), TactileDataGenerator(seed=9).sample().image]
+    ref = ForceEstimator.load(SIM_WEIGHTS, backend="eager").estimate_batch(frames)
+    for backend in ("channels_last", "jit"):
+        got = ForceEstimator.load(SIM_WEIGHTS, backend=backend).estimate_batch(frames)
+        for g, r in zip(got, ref, strict=True):
+            assert np.abs(g.grid_n - r.grid_n).max() <= 0.01 * np.abs(r.grid_n).max()
+    with pytest.raises(DataError, match="unknown FEATS backend"):
+        ForceEstimator.load(SIM_WEIGHTS, backend="tpu")
+
+
+def test_sim_contact_to_force_through_the_pipeline(estimator: ForceEstimator) -> None:
+    """The simulated rig's path: GelContact -> renderer -> TactileFrame -> estimator -> force image."""
+    depth, total = cuboid_press(half_x_m=3e-3, half_y_m=2.5e-3, center_m=(1e-3, 0.5e-3), normal_force_n=9.0)
+    contact = GelContact(depth_m=depth, grid_n=grid_from_depth(depth, total))
+    image = default_renderer()(contact)
+    frame = TactileFrame(t_ns=123, image=image, seq=7, grid_gt_n=contact.grid_n)
+    pipe = TactileForcePipeline(estimator)
+    out = pipe(frame)
+    assert out.t_ns == 123 and out.seq == 7 and out.grid_gt_n is contact.grid_n
+    assert out.force_image.shape == (96, 96, 3) and out.force_image.dtype == np.uint8
+    assert out.normal_force_n == pytest.approx(contact.total_n[2], abs=1.5)
+    # the force image shows the press where the contact is
+    z = out.force_image[..., 2].astype(float)
+    assert z[40:56, 44:60].mean() > 4 * max(z[:10, :10].mean(), 1.0)
+    with pytest.raises(DataError, match="no image"):
+        pipe(TactileFrame(t_ns=0, image=None))

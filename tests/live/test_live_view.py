@@ -1,0 +1,228 @@
+"""The live view on the simulated rig, seen through viser's wire protocol by a websocket client (as a
+browser sees it): all five image streams arrive, nothing is streamed without a client, and a person
+records a demonstration by hand (checkbox, gizmo and width slider messages drive the simulated gripper
+while the lab runtime records a person's episode)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.bench.stream import ViserClient, image_arrivals
+from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime, T_to_wxyz_pos
+from app.services.adapters import RecordingRequest
+from app.services.lab_runtime import EpisodeEnd, LabRuntime
+from farm_core.recording import read_episode
+from farm_core.rig import Rig, RigConfig, build_rig
+
+#: a small wrist camera spares the (shared) CPU; the live view does not care about the size
+SIM = {"realtime": True, "camera_width": 160, "camera_height": 90}
+
+
+def _rig() -> Rig:
+    return build_rig(RigConfig(name="sim", kind="sim", sim=dict(SIM)))
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _config(tmp_path: Path) -> LiveViewConfig:
+    # FEATS weights that do not exist: the view must fall back to the ground truth and say so
+    return LiveViewConfig(port=0, feats_weights=tmp_path / "not-trained.safetensors", idle_poll_s=0.1)
+
+
+@pytest.fixture(scope="module")
+def rig() -> Iterator[Rig]:
+    r = _rig()
+    r.connect()
+    try:
+        yield r
+    finally:
+        r.disconnect()
+
+
+def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path) -> None:
+    view = LiveView(RigOnlyRuntime(rig), _config(tmp_path))
+    try:
+        arrivals, on_message = image_arrivals(view)
+        client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
+        try:
+            _wait(lambda: view.n_clients() == 1, 20, "viser to count the client")
+            assert rig.arm is not None
+            T0 = rig.arm.current_pose()
+            t0 = time.monotonic()
+
+            def moving_and_all_arrived() -> bool:
+                T = T0.copy()  # move the arm so that the wrist camera sees something new
+                T[1, 3] += 0.03 * np.sin(2.0 * (time.monotonic() - t0))
+                assert rig.arm is not None
+                rig.arm.send_target(T)
+                return all(arrivals[k] for k in IMAGE_STREAMS) and len(arrivals["wrist"]) >= 3
+
+            _wait(moving_and_all_arrived, 60, "updates of every image stream")
+            assert rig.arm is not None
+            rig.arm.send_target(T0)
+        finally:
+            client.close()
+        assert all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS)
+        assert view.force_source.kind == "ground truth"
+        assert "no FEATS weights" in view.force_source.detail
+        # without a browser the view sends nothing
+        _wait(lambda: view.n_clients() == 0, 20, "viser to notice the client left")
+        time.sleep(0.5)
+        sent = {k: view.stats[k].sent for k in IMAGE_STREAMS}
+        time.sleep(1.5)
+        assert {k: view.stats[k].sent for k in IMAGE_STREAMS} == sent
+    finally:
+        view.close()
+
+
+def test_default_weights_path_is_the_estimators() -> None:
+    from app.live.view import default_feats_weights
+    from farm_core.force.estimator import SIM_WEIGHTS
+
+    assert default_feats_weights() == SIM_WEIGHTS
+
+
+def test_recording_by_hand_in_simulation(tmp_path: Path) -> None:
+    runtime = LabRuntime(_rig)
+    runtime.start()
+    assert str(runtime.state) == "idle", runtime.snapshot().message
+    view = LiveView(runtime, _config(tmp_path))
+    ends: list[EpisodeEnd] = []
+    client = ViserClient(f"ws://127.0.0.1:{view.port}", lambda _m, _t: None).start()
+    try:
+        _wait(lambda: view.n_clients() == 1, 20, "viser to count the client")
+        rig = runtime.rig
+        assert rig is not None and rig.arm is not None and rig.gripper is not None
+        world: Any = rig.extras["world"]
+        ids = view.control_ids()
+        folder = tmp_path / "episodes" / "000001"
+        runtime.start_recording(
+            RecordingRequest(episode_id=1, episode_dir=folder, task="grape", operator="human"), ends.append
+        )
+        assert str(runtime.state) == "recording"
+
+        # the person switches hand control on, drags the gizmo 4 cm forward and 3 cm down, closes to 30 mm
+        client.send("GuiUpdateMessage", uuid=ids["hand"], updates={"value": True})
+        _wait(lambda: view.hand_control, 10, "hand control to switch on")
+        T0 = rig.arm.current_pose()
+        gap0 = world.finger_gap_m()
+        T1 = T0.copy()
+        T1[:3, 3] += (0.04, 0.0, -0.03)
+        wxyz, pos = T_to_wxyz_pos(T1)
+        client.send(
+            "TransformControlsUpdateMessage",
+            name=ids["gizmo"],
+            wxyz=tuple(float(v) for v in wxyz),
+            position=tuple(float(v) for v in pos),
+            owner="",
+        )
+        client.send("GuiUpdateMessage", uuid=ids["width_mm"], updates={"value": 30.0})
+        try:
+            _wait(lambda: float(np.linalg.norm(world.ee_pose()[:3, 3] - T1[:3, 3])) < 0.005, 60, "the gizmo pose")
+        except AssertionError as err:
+            raise AssertionError(
+                f"{err}: gripper at {world.ee_pose()[:3, 3]}, target {world.ee_target()[:3, 3]}, gizmo at "
+                f"{T1[:3, 3]}; view: {view._hand_md.content!r}; arm error {rig.arm.error}"
+            ) from err
+        _wait(lambda: abs(world.finger_gap_m() - 0.030) < 0.003, 60, "the fingers to close to 30 mm")
+        # the nudge buttons move the target by one step (the keyboard-free way to make small moves)
+        z_before = float(world.ee_target()[2, 3])
+        client.send("GuiUpdateMessage", uuid=ids["nudge"], updates={"value": "z+"})
+        step = view.config.nudge_step_m
+        _wait(lambda: abs(float(world.ee_target()[2, 3]) - (z_before + step)) < 1e-6, 10, "the z+ nudge")
+        assert gap0 > 0.05
+        time.sleep(0.3)  # a few more samples at the new pose
+        end = runtime.finish_recording("save")
+    finally:
+        client.close()
+        view.close()
+        runtime.close()
+    assert end.status == "saved" and ends and ends[0].status == "saved"
+    assert end.files.path is not None
+    ep = read_episode(end.files.path)
+    assert ep.meta is not None and ep.meta.operator == "human"
+    pose = ep.stream("/pose")
+    p = pose.fields["position_m"]
+    assert p[0, 0] < T0[0, 3] + 0.01 and p[-1, 0] > T0[0, 3] + 0.035, "the recorded pose follows the gizmo"
+    assert p[-1, 2] < T0[2, 3] - 0.02
+    gripper = ep.stream("/gripper/state")
+    width = gripper.fields["width_m"]
+    assert width[0] > 0.05 and abs(float(width[-1]) - 0.030) < 0.004, "the recorded width follows the slider"
+
+
+def test_hand_control_refuses_without_a_person_or_after_estop(tmp_path: Path) -> None:
+    runtime = LabRuntime(_rig)
+    runtime.start()
+    view = LiveView(runtime, _config(tmp_path))
+    client = ViserClient(f"ws://127.0.0.1:{view.port}", lambda _m, _t: None).start()
+    try:
+        _wait(lambda: view.n_clients() == 1, 20, "viser to count the client")
+        ids = view.control_ids()
+        client.send("GuiUpdateMessage", uuid=ids["hand"], updates={"value": True})
+        _wait(lambda: view.hand_control, 10, "hand control to switch on")
+        runtime.estop("test")
+        _wait(lambda: not view.hand_control, 10, "the e-stop to switch hand control off")
+        rig = runtime.rig
+        assert rig is not None
+        world: Any = rig.extras["world"]
+        target0 = world.ee_target()
+        T1 = target0.copy()
+        T1[0, 3] += 0.05
+        wxyz, pos = T_to_wxyz_pos(T1)
+        client.send(
+            "TransformControlsUpdateMessage",
+            name=ids["gizmo"],
+            wxyz=tuple(float(v) for v in wxyz),
+            position=tuple(float(v) for v in pos),
+            owner="",
+        )
+        client.send("GuiUpdateMessage", uuid=ids["hand"], updates={"value": True})
+        time.sleep(1.0)
+        assert not view.hand_control
+        assert np.allclose(world.ee_target(), target0)
+    finally:
+        client.close()
+        view.close()
+        runtime.close()
+
+
+def test_feats_loads_in_the_background_while_images_keep_flowing(
+    rig: Rig, tmp_path: Path, gelsight_fixtures: Path
+) -> None:
+    import torch
+
+    from farm_core.force.estimator import save_checkpoint
+    from farm_core.force.network import FeatsUNet
+    from farm_core.force.normalization import load_normalization
+
+    torch.manual_seed(0)
+    norm = load_normalization(gelsight_fixtures / "normalization_08042025_122519.npy")
+    weights = save_checkpoint(FeatsUNet(), norm, tmp_path / "feats.safetensors")  # untrained, the real format
+    view = LiveView(RigOnlyRuntime(rig), LiveViewConfig(port=0, feats_weights=weights, idle_poll_s=0.1))
+    try:
+        arrivals, on_message = image_arrivals(view)
+        client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
+        try:
+            _wait(lambda: view.force_source.kind == "feats", 180, "the FEATS pipeline to load")
+            during_load = {k: len(v) for k, v in arrivals.items()}
+            _wait(lambda: len(arrivals["normal_z"]) > during_load["normal_z"], 60, "FEATS force images")
+        finally:
+            client.close()
+    finally:
+        view.close()
+    # the tactile images kept coming while torch traced the network
+    assert during_load["tactile"] >= 1 and during_load["normal_z"] >= 1
+    assert "FEATS estimate" in view.force_source.detail
