@@ -23,6 +23,7 @@ Commands (thread-safe; applied from the next physics step)::
     world.set_gripper_goal_ticks(ticks)      # XL430 goal position, 0 (open) .. config.ticks_max (closed); the
                                              # actuator set point follows it at the profile velocity
     world.set_gripper_torque(enabled)        # off: the actuator is inactive and the springs open the fingers
+    world.emergency_stop()                   # torque off + arm set point held; lock-free, any thread
 
 State (thread-safe reads)::
 
@@ -224,6 +225,13 @@ def _summed_cross(r: npt.NDArray[np.float64], f: npt.NDArray[np.float64]) -> npt
     return np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
 
 
+def _mat_from_quat(quat: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """3x3 rotation matrix of a wxyz quaternion."""
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, dtype=np.float64))
+    return R.reshape(3, 3)
+
+
 def _quat_from_mat(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.asarray(R, dtype=np.float64).reshape(9))
@@ -266,6 +274,7 @@ class SimWorld:
         )
         self._target_T = np.asarray(cfg.home_ee_pose, dtype=np.float64).reshape(4, 4).copy()
         self._target_quat = _quat_from_mat(self._target_T[:3, :3])
+        self._hold_requested = False
         self._mocap_at_target = True
         self._goal_ticks = 0
         self._profile_ticks = 0.0
@@ -396,6 +405,14 @@ class SimWorld:
         dt = self.timestep_s
         pos = d.mocap_pos[self._mocap_id]
         quat = d.mocap_quat[self._mocap_id]
+        if self._hold_requested:
+            # an emergency stop: the set point stops where it is (a held target, as franky's stop holds)
+            self._hold_requested = False
+            T = np.eye(4)
+            T[:3, :3] = _mat_from_quat(quat)
+            T[:3, 3] = pos
+            self._target_T, self._target_quat = T, quat.copy()
+            self._mocap_at_target = True
         if self._mocap_at_target:
             return False
         dp = self._target_T[:3, 3] - pos
@@ -666,6 +683,16 @@ class SimWorld:
     def gripper_profile_ticks(self) -> int:
         """Where the profile generator's set point is now, in ticks (the goal once the profile has arrived)."""
         return round(self._profile_ticks)
+
+    def emergency_stop(self) -> None:
+        """Gripper torque off and the arm's set point held where it is, without waiting for the step lock.
+
+        The real-time thread can hold the lock for a whole render under load; flipping the actuator-disable
+        bit and raising a flag need no lock, and the next physics step (at most one timestep later) applies
+        both. Safe from any thread.
+        """
+        self._set_torque_locked(False)
+        self._hold_requested = True
 
     def set_gripper_torque(self, enabled: bool) -> None:
         """Torque on: the position actuator holds the goal; off: it exerts nothing and the springs open."""

@@ -253,7 +253,8 @@ def _measure(args: argparse.Namespace, device: torch.device, peer: _Peer | None)
     bf16 = {int(x) for x in args.bf16_batches.split(",") if x}
     if batches:
         tcfg = train_config_for_preset(args.preset, log_every=10**6, save_every=10**6)
-        trainer = Trainer(pcfg, tcfg, ds, tempfile.mkdtemp(prefix="farm-bench-policy-"), device=device, resume=False)
+        scratch = tempfile.TemporaryDirectory(prefix="farm-bench-policy-")
+        trainer = Trainer(pcfg, tcfg, ds, scratch.name, device=device, resume=False)
         for b in batches:
             batch = {k: v.to(device) for k, v in ds.batch(b).items()}
             if peer is not None:
@@ -274,6 +275,7 @@ def _measure(args: argparse.Namespace, device: torch.device, peer: _Peer | None)
             if theirs:
                 peer_res[f"train_step_s_b{b}"] = _median(theirs)
         del trainer
+        scratch.cleanup()
     if peer is not None:
         res["peer"] = peer_res
     return res

@@ -11,7 +11,9 @@ It runs its own viser server (its own port, loopback by default) and three threa
   FEATS weights exist or while they load) as three colour-mapped channel images and, under hand control,
   steps the dual-mode gripper controller with the estimate;
 * ``live-feats`` loads the FEATS pipeline once in the background (importing torch and tracing the network
-  take seconds) and re-checks for the weights file every ``weights_poll_s`` while it is missing.
+  take seconds) and re-checks for the weights file every ``weights_poll_s`` while it is missing;
+  ``live-feats-run`` then estimates the force of the newest tactile frame whenever it is free (a slow
+  estimator skips frames, counted in ``feats_skipped``, and never holds up the tactile image).
 
 The image threads wait on the camera and the tactile sensor for their next frame (``Device.read``: always
 the newest frame, never a backlog); everything else is read with ``read_latest``, and the simulation's lock
@@ -199,6 +201,11 @@ class LiveView:
         self._pipeline: Any = force_pipeline
         self._pipeline_lock = threading.Lock()
         self._loader: threading.Thread | None = None
+        self._feats_cond = threading.Condition()
+        self._feats_slot: tuple[Rig, TactileFrame] | None = None
+        self._feats_thread: threading.Thread | None = None
+        #: tactile frames FEATS had no time for (a newer frame replaced them before it was free)
+        self.feats_skipped = 0
         weights = self.config.feats_weights or default_feats_weights()
         self._weights = weights
         if force_pipeline is not None:
@@ -564,8 +571,8 @@ class LiveView:
 
     def force_of(self, frame: TactileFrame) -> tuple[npt.NDArray[np.float64] | None, float | None, str]:
         """Force grid (3x24x32, N per cell, normal negative when pressing), total normal force (N) and the
-        source (``feats`` | ``ground truth`` | ``none``) for one tactile frame."""
-        self._ensure_loader()
+        source (``feats`` | ``ground truth`` | ``none``) for one tactile frame (runs FEATS on the caller's
+        thread when it is loaded)."""
         with self._pipeline_lock:
             pipe = self._pipeline
         if pipe is not None and frame.image is not None:
@@ -577,11 +584,52 @@ class LiveView:
         return None, None, "none"
 
     def _update_force(self, rig: Rig | None, frame: TactileFrame) -> None:
+        """Send the tactile image at once; the force from the ground truth inline, or from FEATS on the
+        ``live-feats-run`` thread (newest frame only: a slow estimator never holds up the tactile image)."""
         if rig is None:
             return
         if frame.image is not None and self.server.get_clients():
             self._push(self._tactile, "tactile", frame.image, frame.t_ns, rig.clock.now_ns())
+        self._ensure_loader()
+        with self._pipeline_lock:
+            pipe = self._pipeline
+        if pipe is not None and frame.image is not None:
+            with self._feats_cond:
+                if self._feats_slot is not None:
+                    self.feats_skipped += 1
+                self._feats_slot = (rig, frame)
+                self._feats_cond.notify()
+                if self._feats_thread is None:
+                    self._feats_thread = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
+                    self._feats_thread.start()
+            return
         grid, fz, source = self.force_of(frame)
+        self._apply_force(rig, frame, grid, fz, source)
+
+    def _feats_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._feats_cond:
+                self._feats_cond.wait_for(lambda: self._feats_slot is not None or self._stop.is_set(), timeout=0.5)
+                job, self._feats_slot = self._feats_slot, None
+            if job is None:
+                continue
+            rig, frame = job
+            try:
+                grid, fz, source = self.force_of(frame)
+                self._apply_force(rig, frame, grid, fz, source)
+            except Exception:
+                log.exception("live view FEATS update failed")
+                self._stop.wait(1.0)
+
+    def _apply_force(
+        self,
+        rig: Rig,
+        frame: TactileFrame,
+        grid: npt.NDArray[np.float64] | None,
+        fz: float | None,
+        source: str,
+    ) -> None:
+        """Send the force images of ``frame``, step the hand controller with ``fz``, extend the plot."""
         if grid is None or fz is None:
             if source == "none":
                 self.force_source = ForceSource("none", "no force: the frame has neither an image nor ground truth")
@@ -677,6 +725,8 @@ class LiveView:
         if self._unsubscribe is not None:
             with contextlib.suppress(Exception):
                 self._unsubscribe()
-        for th in self._threads:
+        with self._feats_cond:
+            self._feats_cond.notify_all()
+        for th in [*self._threads, *([self._feats_thread] if self._feats_thread is not None else [])]:
             th.join(timeout=2.0)
         self.server.stop()

@@ -273,12 +273,10 @@ class LabRuntime:
         if rig is None:
             return
         world = rig.extras.get("world") if rig.is_sim else None
-        fast = getattr(world, "_set_torque_locked", None)
+        fast = getattr(world, "emergency_stop", None)
         if callable(fast):
-            # interim fast path for the simulated rig: SimWorld.set_gripper_torque waits for the physics
-            # step lock, which the real-time thread can hold for hundreds of ms under load; flipping the
-            # actuator-disable bit needs no lock (MuJoCo reads it at the next step)
-            fast(False)
+            # the simulated rig stops without waiting for its physics step lock (held through renders)
+            fast()
 
         def run() -> None:
             if rig.gripper is not None and rig.gripper.connected:

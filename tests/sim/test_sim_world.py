@@ -175,3 +175,31 @@ def test_fragments_add_objects_and_bad_mjcf_is_reported() -> None:
     assert world.body_pose("x_ball")[2, 3] == pytest.approx(0.01, abs=0.002)  # fell onto the table
     with pytest.raises(ValueError, match="did not compile"):
         SimWorld(fragments=[SceneFragment(name="bad", worldbody="<body><geom type='nonsense'/></body>")])
+
+
+def test_emergency_stop_needs_no_lock_and_holds_the_arm() -> None:
+    """From another thread while the step lock is held: torque goes off at once, the set point freezes."""
+    import threading
+
+    from sim.world import SimWorld, WorldConfig
+
+    world = SimWorld(WorldConfig(seed=0))
+    try:
+        world.reset(0)
+        world.set_gripper_torque(True)
+        far = world.ee_pose()
+        far[2, 3] += 0.2
+        world.set_ee_target(far)
+        world.step_for(0.05)
+        with world.lock:  # as the real-time thread holds it while rendering
+            done = threading.Event()
+            threading.Thread(target=lambda: (world.emergency_stop(), done.set())).start()
+            assert done.wait(1.0)
+            assert not world.gripper_torque_enabled
+        world.step(1)
+        held = world.ee_target()
+        assert held[2, 3] < far[2, 3] - 0.05  # the target no longer points at the far pose
+        world.step_for(0.2)
+        assert abs(world.ee_target()[2, 3] - held[2, 3]) < 1e-9
+    finally:
+        world.close()

@@ -75,7 +75,13 @@ def run(args: argparse.Namespace) -> int:
     )
     dataset = _open_dataset(args.dataset, pcfg.n_obs_steps, pcfg.horizon)
     trainer = Trainer(
-        pcfg, tcfg, dataset, args.out, device=args.device, resume=not args.no_resume, dataset_path=str(args.dataset)
+        pcfg,
+        tcfg,
+        dataset,
+        args.out,
+        device=args.device,
+        resume=not args.no_resume,
+        dataset_path=str(Path(args.dataset).resolve()),
     )
     if trainer.resumed_from is not None:
         sys.stderr.write(f"resuming from {trainer.resumed_from} (step {trainer.step})\n")
