@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 # Debian packages: headless Chromium for browser tests, libusb for pyrealsense2, EGL/Mesa for MuJoCo.
 APT_PACKAGES := chromium libusb-1.0-0 libegl1 libgl1-mesa-dri libgles2 ffmpeg
 
-.PHONY: install system run test lint typecheck frontend clean
+.PHONY: install system run test lint typecheck frontend clean lerobot-env
 
 install: $(STAMP)
 
@@ -26,6 +26,19 @@ $(SYS_STAMP):
 	@touch $@
 
 system: $(SYS_STAMP)
+
+# A separate environment with LeRobot (the peer of `farm bench policy --peer-python` and of the export
+# check FARM_LEROBOT_PYTHON): lerobot 0.4.x on Python 3.11, reusing this project's torch through a .pth.
+LEROBOT_ENV := .venv-lerobot
+lerobot-env: $(LEROBOT_ENV)/.stamp
+
+$(LEROBOT_ENV)/.stamp: $(STAMP)
+	python3.11 -m venv $(LEROBOT_ENV)
+	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(LEROBOT_ENV)/lib/python3.11/site-packages/farm.pth
+	$(LEROBOT_ENV)/bin/pip install -q --no-deps lerobot==0.4.4 "accelerate>=1.10,<2" torchcodec
+	$(LEROBOT_ENV)/bin/pip install -q "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "av>=15,<16" \
+	    jsonlines draccus==0.10.0 "deepdiff>=7,<9" termcolor einops
+	@touch $@
 
 $(STAMP): pyproject.toml requirements.lock $(SYS_STAMP)
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)

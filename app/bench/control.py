@@ -2,10 +2,14 @@
 
 The policy runner (:class:`farm_core.control.runner.PolicyRunner`, real-time mode) drives the analytic
 spring plant rig in wall-clock time: the dual-mode controller steps on every 25 Hz tactile frame, the
-policy ticks at 7 Hz, and the next chunk is inferred on a worker thread. The inference load is the
-paper-configuration FARM diffusion policy from :mod:`farm_core.policy` (ResNet-18 per image, U-Net with
-down dims 512-1024-2048, DDIM 10 steps; random weights: the cost is the same) when that package is there,
-else a torch workload of comparable cost (two ResNet-18 and ten passes of a 1D conv stack). Its output is
+policy ticks at 7 Hz, and the next chunk is inferred concurrently: by default in a child process
+(:class:`farm_core.control.inference_process.ProcessChunkPolicy`, one torch thread, lowered priority), as a
+deployment runs it, so inference never holds the control process's interpreter lock; ``--inference
+thread`` keeps it on a thread for comparison. The inference load is the paper-configuration FARM diffusion
+policy from :mod:`farm_core.policy` (ResNet-18 per image, U-Net with down dims 512-1024-2048, DDIM 10
+steps; random weights: the cost is the same), by default with the int8 FastSampler on the CPU, when that
+package is there, else a torch workload of comparable cost (two ResNet-18 and ten passes of a 1D conv
+stack). Its output is
 discarded; the executed actions come from a scripted grasp-and-hold policy so the plant stays in its
 workspace. ``load`` in the result says which load ran.
 
@@ -48,10 +52,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="torch device for the load: auto, cpu, cuda")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads for the load (<= 2 on shared hosts)")
     parser.add_argument(
+        "--inference",
+        choices=("process", "thread"),
+        default="process",
+        help="process: the load runs in a child process (farm_core.control.inference_process, as deployed); "
+        "thread: on a thread of the control process",
+    )
+    parser.add_argument(
         "--fast",
-        choices=("none", "fp32", "fp16", "bf16", "int8"),
-        default="none",
-        help="attach farm_core.policy.fast.FastSampler at this precision (paper load only)",
+        choices=("auto", "none", "fp32", "fp16", "bf16", "int8"),
+        default="auto",
+        help="attach farm_core.policy.fast.FastSampler at this precision (paper load only); auto: int8 on the "
+        "CPU (batch-1 inference there is bound by reading the U-Net's weights), fp16 on CUDA",
     )
 
 
@@ -113,6 +125,43 @@ class _SyntheticLoad:
         for _ in range(10):
             x = self.unet(x)
         return np.asarray(x[0, :, :16].T.float().cpu().numpy())
+
+
+def fast_precision(fast: str, device: torch.device) -> str:
+    """The FastSampler precision for ``--fast`` on ``device`` ("auto" resolved)."""
+    if fast != "auto":
+        return fast
+    return "fp16" if device.type == "cuda" else "int8"
+
+
+def build_load(choice: str, device_name: str, fast: str) -> tuple[Any, str]:
+    """The inference load ``choice`` (auto, paper or synthetic) on ``device_name`` and its description;
+    module-level so that the inference child process can build it."""
+    device = _device(device_name)
+    fast = fast_precision(fast, device)
+    if choice in ("auto", "paper"):
+        try:
+            return _paper_policy(device, fast)
+        except ImportError as err:
+            if choice == "paper":
+                raise
+            progress(f"bench control: farm_core.policy not importable ({err}); using the synthetic load")
+    load = _SyntheticLoad(device)
+    return load, "synthetic torch workload (2x ResNet-18 + 10 passes of a 512-2048 wide conv1d stack)"
+
+
+class _ChildLoad:
+    """What the inference child runs: the load, returning its chunk (the parent discards it)."""
+
+    def __init__(self, choice: str, device_name: str, fast: str) -> None:
+        self.load, self.description = build_load(choice, device_name, fast)
+        self.device = _device(device_name)
+
+    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        out = self.load.predict_chunk(obs)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        return np.asarray(out)
 
 
 class _LoadedPolicy:
@@ -184,18 +233,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     load: Any = None
     load_desc = "none"
-    choice = args.load
-    if choice in ("auto", "paper"):
-        try:
-            load, load_desc = _paper_policy(device, args.fast)
-        except ImportError as err:
-            if choice == "paper":
-                raise
-            progress(f"bench control: farm_core.policy not importable ({err}); using the synthetic load")
-            choice = "synthetic"
-    if choice == "synthetic":
-        load = _SyntheticLoad(device)
-        load_desc = "synthetic torch workload (2x ResNet-18 + 10 passes of a 512-2048 wide conv1d stack)"
+    child: Any = None
+    if args.load != "none" and args.inference == "process":
+        from farm_core.control.inference_process import ProcessChunkPolicy
+
+        progress("bench control: starting the inference process")
+        child = ProcessChunkPolicy(_ChildLoad, args.load, str(device), args.fast, threads=max(1, int(args.threads)))
+        load, load_desc = child, f"{args.load} load in a child process ({child.description})"
+    elif args.load != "none":
+        load, load_desc = build_load(args.load, str(device), args.fast)
     policy: Any = scripted
     loaded: _LoadedPolicy | None = None
     if load is not None:
@@ -211,7 +257,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         loaded.times_s.clear()
         policy = loaded
     progress(f"bench control: {args.duration:.0f} s of control with load: {load_desc}")
-    res = _run(policy, args.duration)
+    try:
+        res = _run(policy, args.duration)
+    finally:
+        if child is not None:
+            child.close()
     jit = _jitter_ms(res, CONTROL_PERIOD_S)
     pol = np.abs(np.asarray(res.policy_periods_s) - 1.0 / 7.0) * 1e3
     inf = np.asarray(loaded.times_s if loaded is not None else res.inference_latency_s)
@@ -238,6 +288,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if res.control_latency_s
         else None,
         "load": load_desc,
+        "inference": args.inference if load is not None else "none",
         "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""),
         "torch_threads": torch.get_num_threads(),
         "duration_s": res.duration_s,
