@@ -2,8 +2,12 @@
 
 A real ``farm serve`` process (simulated rig in real time, SQLite) is started; this process is the
 client side: ``--clients`` concurrent HTTP clients (asyncio, httpx) each read the rig status and the
-episode, session and job lists in turn for ``--seconds``. Reports latency percentiles, errors, and the
-recorder's dropped frames per stream of the episode recorded meanwhile.
+episode, session and job lists in turn for ``--seconds``, pausing ``--think-ms`` between requests (default:
+the dashboard's rig polling period, so each client loads the server as one open dashboard does; the
+clients start at staggered phases, as independent users do). ``--think-ms 0`` measures saturation
+instead: then the latency is the queue in front of a server running at its capacity (``requests_per_s``).
+Reports latency percentiles, errors, and the recorder's dropped frames per stream of the episode recorded
+meanwhile.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from app.cli.output import progress
 
 #: what each client reads, in turn
 PATHS = ("/api/v1/rig", "/api/v1/episodes", "/api/v1/sessions", "/api/v1/training-jobs")
+#: the dashboard polls the rig status this often (frontend/src/App.tsx)
+DASHBOARD_POLL_MS = 500.0
 RIG_TOML = """
 name = "sim-bench"
 kind = "sim"
@@ -43,7 +49,12 @@ camera_height = {h}
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clients", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--think-ms", type=float, default=50.0, help="pause between a client's requests")
+    parser.add_argument(
+        "--think-ms",
+        type=float,
+        default=DASHBOARD_POLL_MS,
+        help="pause between a client's requests (default: the dashboard's rig polling period)",
+    )
     parser.add_argument("--camera-width", type=int, default=848)
     parser.add_argument("--camera-height", type=int, default=480)
 
@@ -66,6 +77,8 @@ async def _clients(url: str, token: str, n: int, seconds: float, think_s: float)
         async def one(i: int) -> None:
             nonlocal errors
             k = i
+            # independent clients: each starts at its own phase of the polling period
+            await asyncio.sleep(think_s * i / n)
             while time.monotonic() < end:
                 t = time.perf_counter()
                 try:
@@ -142,7 +155,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bench": "api",
         "clients": args.clients,
         "seconds": args.seconds,
+        "think_ms": args.think_ms,
         "requests": len(lat),
+        "requests_per_s": len(lat) / args.seconds,
         "errors": errors,
         "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
         "p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,

@@ -151,6 +151,7 @@ class GelSightRenderer:
         self._rng = np.random.default_rng(self.config.seed)
         ys, xs = np.mgrid[0:IMAGE_ROWS, 0:IMAGE_COLS].astype(np.float32)
         self._xs, self._ys = xs, ys
+        self._flat_img: F32 | None = None
 
     def with_(self, appearance: Appearance | None = None, **config: object) -> GelSightRenderer:
         """A renderer with another appearance and/or changed :class:`RenderConfig` fields."""
@@ -163,36 +164,112 @@ class GelSightRenderer:
 
     def render(self, depth_m: npt.ArrayLike, shear_m: npt.ArrayLike | None = None) -> U8:
         """``depth_m``: 240x320 indentation (m, >= 0); ``shear_m``: optional 240x320x2 gel displacement (m,
-        x along columns, y along rows). Returns 240x320x3 uint8 RGB."""
+        x along columns, y along rows). Returns 240x320x3 uint8 RGB.
+
+        Only the region the contact changes (indentation after smoothing, displaced markers, plus a margin
+        for the gradient) is shaded; the rest is the no-contact image, so a light touch costs little."""
         depth = np.asarray(depth_m, dtype=np.float32)
         if depth.shape != (IMAGE_ROWS, IMAGE_COLS):
             raise ValueError(f"depth_m has shape {depth.shape}, expected ({IMAGE_ROWS}, {IMAGE_COLS})")
-        cfg, app = self.config, self.appearance
-        depth_px = np.clip(depth, 0.0, None) / np.float32(PIXEL_SIZE_M)
-        if cfg.gel_smoothing_px > 0:
-            depth_px = np.asarray(cv2.GaussianBlur(depth_px, (0, 0), cfg.gel_smoothing_px), dtype=np.float32)
-        shade, _ = _shading(depth_px, cfg.lights)
-        gel = app.gel_rgb + shade
-        touch = np.clip(depth_px / np.float32(cfg.contact_depth_px), 0.0, 1.0)[..., None] * cfg.contact_whitening
-        gel = gel * (1 - touch) + np.asarray(cfg.contact_tint_rgb, dtype=np.float32) * touch
-        alpha, dot_rgb = app.dot_alpha, app.dot_rgb
+        cfg = self.config
+        shear_px: F32 | None = None
         if shear_m is not None:
             shear_px = np.asarray(shear_m, dtype=np.float32) / np.float32(PIXEL_SIZE_M)
             if shear_px.shape != (IMAGE_ROWS, IMAGE_COLS, 2):
                 raise ValueError(f"shear_m has shape {shear_px.shape}, expected ({IMAGE_ROWS}, {IMAGE_COLS}, 2)")
-            if np.abs(shear_px).max() > 1e-3:
-                mx, my = self._xs - shear_px[..., 0], self._ys - shear_px[..., 1]
-                remap = cv2.remap
-                alpha = np.asarray(remap(alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32)
-                dot_rgb = np.asarray(
-                    remap(dot_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
-                )
+            if np.abs(shear_px).max() <= SHEAR_VISIBLE_PX:
+                shear_px = None
+        img = self._flat.copy()
+        box = _changed_box(depth, shear_px, cfg.gel_smoothing_px)
+        if box is not None:
+            r0, r1, c0, c1 = box
+            img[r0:r1, c0:c1] = self._render_region(depth, shear_px, box)
+        if cfg.noise_std > 0:
+            img += _noise_window(self._rng) * np.float32(cfg.noise_std)
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+    @property
+    def _flat(self) -> F32:
+        """The no-contact image (HxWx3 float32), composed once per renderer."""
+        if self._flat_img is None:
+            a = self.appearance.dot_alpha[..., None]
+            self._flat_img = np.asarray(
+                self.appearance.gel_rgb * (1 - a) + self.appearance.dot_rgb * a, dtype=np.float32
+            )
+        return self._flat_img
+
+    def _render_region(self, depth: F32, shear_px: F32 | None, box: tuple[int, int, int, int]) -> F32:
+        """The image inside ``box`` (rows r0:r1, columns c0:c1) with the contact's shading and markers."""
+        cfg, app = self.config, self.appearance
+        r0, r1, c0, c1 = box
+        # smooth a larger window so the blur inside the box sees the same neighbourhood as on the full image
+        pad = int(np.ceil(4 * cfg.gel_smoothing_px)) + 1 if cfg.gel_smoothing_px > 0 else 0
+        R0, R1, C0, C1 = max(0, r0 - pad), min(IMAGE_ROWS, r1 + pad), max(0, c0 - pad), min(IMAGE_COLS, c1 + pad)
+        depth_px = np.clip(depth[R0:R1, C0:C1], 0.0, None) / np.float32(PIXEL_SIZE_M)
+        if cfg.gel_smoothing_px > 0:
+            depth_px = np.asarray(
+                cv2.GaussianBlur(depth_px, (0, 0), cfg.gel_smoothing_px, borderType=cv2.BORDER_REFLECT_101),
+                dtype=np.float32,
+            )
+        depth_px = depth_px[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
+        shade, _ = _shading(depth_px, cfg.lights)
+        gel = app.gel_rgb[r0:r1, c0:c1] + shade
+        touch = np.clip(depth_px / np.float32(cfg.contact_depth_px), 0.0, 1.0)[..., None] * cfg.contact_whitening
+        gel = gel * (1 - touch) + np.asarray(cfg.contact_tint_rgb, dtype=np.float32) * touch
+        if shear_px is not None:
+            mx = self._xs[r0:r1, c0:c1] - shear_px[r0:r1, c0:c1, 0]
+            my = self._ys[r0:r1, c0:c1] - shear_px[r0:r1, c0:c1, 1]
+            remap = cv2.remap
+            alpha = np.asarray(
+                remap(app.dot_alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+            )
+            dot_rgb = np.asarray(
+                remap(app.dot_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+            )
+        else:
+            alpha, dot_rgb = app.dot_alpha[r0:r1, c0:c1], app.dot_rgb[r0:r1, c0:c1]
         dot = dot_rgb + shade * cfg.dot_shading
         a = alpha[..., None]
-        img = gel * (1 - a) + dot * a
-        if cfg.noise_std > 0:
-            img = img + self._rng.normal(0.0, cfg.noise_std, img.shape).astype(np.float32)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        return np.asarray(gel * (1 - a) + dot * a, dtype=np.float32)
+
+
+#: marker displacement (pixels) below which the markers are drawn where they are
+SHEAR_VISIBLE_PX = 1e-3
+#: sensor noise comes from a few pre-drawn standard-normal tiles larger than the frame, read at a random
+#: tile and offset per frame: drawing 230k normal samples per frame would cost more than the rendering
+NOISE_TILES = 4
+NOISE_MARGIN_PX = 64
+
+
+@lru_cache(maxsize=1)
+def _noise_bank() -> F32:
+    rng = np.random.default_rng(0x6E015E)
+    shape = (NOISE_TILES, IMAGE_ROWS + NOISE_MARGIN_PX, IMAGE_COLS + NOISE_MARGIN_PX, 3)
+    return rng.standard_normal(shape, dtype=np.float32)
+
+
+def _noise_window(rng: np.random.Generator) -> F32:
+    """A 240x320x3 float32 window of standard-normal noise (per pixel N(0, 1), a new window per call)."""
+    tile, dy, dx = rng.integers(NOISE_TILES), rng.integers(NOISE_MARGIN_PX), rng.integers(NOISE_MARGIN_PX)
+    return _noise_bank()[tile, dy : dy + IMAGE_ROWS, dx : dx + IMAGE_COLS]
+
+
+def _changed_box(depth: F32, shear_px: F32 | None, smoothing_px: float) -> tuple[int, int, int, int] | None:
+    """Rows r0:r1 and columns c0:c1 (half-open) outside which the frame equals the no-contact image: the
+    indentation grown by the smoothing's reach and the gradient's stencil, and the displaced markers."""
+    mask = depth > 0
+    if shear_px is not None:
+        mask = mask | (np.abs(shear_px).max(axis=2) > SHEAR_VISIBLE_PX)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    grow = int(np.ceil(4 * smoothing_px)) + 2 if smoothing_px > 0 else 2
+    return (
+        max(0, int(rows[0]) - grow),
+        min(IMAGE_ROWS, int(rows[-1]) + 1 + grow),
+        max(0, int(cols[0]) - grow),
+        min(IMAGE_COLS, int(cols[-1]) + 1 + grow),
+    )
 
 
 @lru_cache(maxsize=1)

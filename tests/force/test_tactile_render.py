@@ -92,3 +92,46 @@ def test_cuboid_press_looks_like_the_real_frame(gelsight_fixtures: Path, artifac
         g = lum(img)
         assert g[inside].mean() > g[ring].mean() + 2
     assert np.abs(sim.reshape(-1, 3).mean(0) - real.reshape(-1, 3).mean(0)).max() < 25
+
+
+def _full_frame_reference(r: GelSightRenderer, depth_m: np.ndarray, shear_m: np.ndarray | None) -> np.ndarray:
+    """The image formation computed over the whole frame (no region restriction), noise off."""
+    from sim.tactile.render import _shading
+
+    cfg, app = r.config, r.appearance
+    d = cv2.GaussianBlur(np.clip(depth_m, 0, None).astype(np.float32) / np.float32(PIXEL_SIZE_M), (0, 0), 1.2)
+    shade, _ = _shading(d, cfg.lights)
+    touch = np.clip(d / np.float32(cfg.contact_depth_px), 0, 1)[..., None] * cfg.contact_whitening
+    gel = (app.gel_rgb + shade) * (1 - touch) + np.asarray(cfg.contact_tint_rgb, np.float32) * touch
+    alpha, dot_rgb = app.dot_alpha, app.dot_rgb
+    if shear_m is not None:
+        ys, xs = np.mgrid[0:240, 0:320].astype(np.float32)
+        s = shear_m.astype(np.float32) / np.float32(PIXEL_SIZE_M)
+        mx, my = xs - s[..., 0], ys - s[..., 1]
+        alpha = np.asarray(
+            cv2.remap(app.dot_alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+        )
+        dot_rgb = np.asarray(
+            cv2.remap(app.dot_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+        )
+    a = alpha[..., None]
+    img = gel * (1 - a) + (dot_rgb + shade * cfg.dot_shading) * a
+    return np.asarray(np.clip(img + 0.5, 0, 255).astype(np.uint8))
+
+
+def test_region_rendering_equals_the_whole_frame_computation() -> None:
+    r = GelSightRenderer(config=RenderConfig(noise_std=0.0))
+    depth, _ = cuboid_press(normal_force_n=6.0)
+    shear = np.zeros((240, 320, 2), np.float32)
+    shear[60:120, 80:200] = (0.15e-3, -0.1e-3)
+    for d, s in ((depth, None), (depth, shear), (np.zeros_like(depth), shear)):
+        got = r.render(d, s).astype(int)
+        assert int(np.abs(got - _full_frame_reference(r, d, s).astype(int)).max()) <= 1
+
+
+def test_sensor_noise_is_fresh_per_frame_with_the_configured_spread() -> None:
+    r = GelSightRenderer(config=RenderConfig(noise_std=2.0, seed=3))
+    clean = GelSightRenderer(config=RenderConfig(noise_std=0.0)).render(np.zeros((240, 320), np.float32))
+    a, b = (r.render(np.zeros((240, 320), np.float32)).astype(float) - clean for _ in range(2))
+    assert 1.7 < float(a.std()) < 2.3 and abs(float(a.mean())) < 0.2
+    assert float(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.2  # not the same noise twice

@@ -83,8 +83,9 @@ def test_realtime_rig_streams_paced_to_the_wall_clock() -> None:
         last = rig.pose.read(timeout_s=2.0)
         sim_elapsed = (last.t_ns - first.t_ns) / 1e9
         assert all(b.t_ns > a.t_ns for a, b in itertools.pairwise(frames))
-        # paced: sim time neither races ahead nor crawls (loose bounds: a shared 2-core machine)
-        assert 0.3 * wall < sim_elapsed < 1.5 * wall + 0.1
+        # paced: sim time neither races ahead nor crawls (loose bounds: a shared 2-core machine); a late
+        # start is caught up by design as long as it stays within the world's maximum lag
+        assert 0.3 * wall < sim_elapsed < 1.5 * wall + world.config.realtime_max_lag_s + 0.1
         assert rig.tactile is not None and rig.tactile.read_latest(max_age_s=0.5).grid_gt_n is not None
     assert not world.realtime
 
