@@ -37,7 +37,7 @@ $(LEROBOT_ENV)/.stamp: $(STAMP)
 	echo "$(CURDIR)/$(VENV)/lib/python3.11/site-packages" > $(LEROBOT_ENV)/lib/python3.11/site-packages/farm.pth
 	$(LEROBOT_ENV)/bin/pip install -q --no-deps lerobot==0.4.4 "accelerate>=1.10,<2" torchcodec
 	$(LEROBOT_ENV)/bin/pip install -q "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "av>=15,<16" \
-	    jsonlines draccus==0.10.0 "deepdiff>=7,<9" termcolor einops
+	    jsonlines draccus==0.10.0 "deepdiff>=7,<9" termcolor einops "diffusers>=0.27.2,<0.36"
 	@touch $@
 
 $(STAMP): pyproject.toml requirements.lock $(SYS_STAMP)

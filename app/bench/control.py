@@ -7,7 +7,7 @@ policy ticks at 7 Hz, and the next chunk is inferred concurrently: by default in
 deployment runs it, so inference never holds the control process's interpreter lock; ``--inference
 thread`` keeps it on a thread for comparison. The inference load is the paper-configuration FARM diffusion
 policy from :mod:`farm_core.policy` (ResNet-18 per image, U-Net with down dims 512-1024-2048, DDIM 10
-steps; random weights: the cost is the same), by default with the int8 FastSampler on the CPU, when that
+steps; random weights: the cost is the same), by default with the fp16 FastSampler, when that
 package is there, else a torch workload of comparable cost (two ResNet-18 and ten passes of a 1D conv
 stack). Its output is
 discarded; the executed actions come from a scripted grasp-and-hold policy so the plant stays in its
@@ -62,8 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fast",
         choices=("auto", "none", "fp32", "fp16", "bf16", "int8"),
         default="auto",
-        help="attach farm_core.policy.fast.FastSampler at this precision (paper load only); auto: int8 on the "
-        "CPU (batch-1 inference there is bound by reading the U-Net's weights), fp16 on CUDA",
+        help="attach farm_core.policy.fast.FastSampler at this precision (paper load only); auto: fp16 (its "
+        "actions match fp32 to ~2e-3, `farm bench policy`; batch-1 inference is bound by reading the U-Net's "
+        "weights, which fp16 halves)",
     )
 
 
@@ -129,9 +130,8 @@ class _SyntheticLoad:
 
 def fast_precision(fast: str, device: torch.device) -> str:
     """The FastSampler precision for ``--fast`` on ``device`` ("auto" resolved)."""
-    if fast != "auto":
-        return fast
-    return "fp16" if device.type == "cuda" else "int8"
+    del device  # fp16 holds accuracy and halves the weight traffic on the CPU and on CUDA alike
+    return "fp16" if fast == "auto" else fast
 
 
 def build_load(choice: str, device_name: str, fast: str) -> tuple[Any, str]:

@@ -17,12 +17,14 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
@@ -99,7 +101,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-repeats", type=int, default=3, help="timed chunks per configuration")
     parser.add_argument("--train-repeats", type=int, default=2, help="timed training steps per batch size")
     parser.add_argument("--train-batches", default="8,64", help="comma list of training batch sizes ('' = none)")
-    parser.add_argument("--bf16-batches", default="8", help="batch sizes also timed with bf16 autocast training")
+    parser.add_argument(
+        "--bf16-batches",
+        default="auto",
+        help="batch sizes also timed with bf16 autocast training (auto: 8 where the CPU or GPU computes bf16 "
+        "natively, none on a CPU that emulates it, where it is ~40x slower and takes minutes)",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--variant", default="farm", help="policy variant (farm: two image inputs)")
     parser.add_argument("--preset", default="paper", choices=("paper", "smoke"), help="network size")
@@ -110,6 +117,12 @@ class _Peer:
     """The LeRobot policy in its own Python, driven line by line (see :data:`PEER_SCRIPT`)."""
 
     def __init__(self, python: str, payload: dict[str, Any]) -> None:
+        found = shutil.which(python)
+        if found is None:
+            raise ConfigurationError(
+                f"--peer-python '{python}' is not an executable Python (make lerobot-env creates .venv-lerobot)"
+            )
+        python = str(Path(found).absolute())  # the peer runs from '/': a relative path would not resolve there
         self.python = python
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
         self._err: IO[str] = tempfile.TemporaryFile("w+")  # noqa: SIM115 - closed in close()
@@ -250,7 +263,11 @@ def _measure(args: argparse.Namespace, device: torch.device, peer: _Peer | None)
     res = _measure_chunks(args, device, peer, pcfg, ds, peer_res, sync)
 
     batches = [int(x) for x in args.train_batches.split(",") if x]
-    bf16 = {int(x) for x in args.bf16_batches.split(",") if x}
+    bf16_spec = args.bf16_batches
+    if bf16_spec == "auto":
+        native = device.type == "cuda" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        bf16_spec = "8" if native else ""
+    bf16 = {int(x) for x in bf16_spec.split(",") if x}
     if batches:
         tcfg = train_config_for_preset(args.preset, log_every=10**6, save_every=10**6)
         scratch = tempfile.TemporaryDirectory(prefix="farm-bench-policy-")

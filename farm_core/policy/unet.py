@@ -31,12 +31,44 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat((emb.sin(), emb.cos()), dim=-1)
 
 
+#: input channels from which a stride-1 convolution runs as one matrix product (im2col + addmm): for the
+#: U-Net's wide, short layers (1024-2048 channels, 8-16 steps) the CPU convolution kernels' backward pass
+#: is 1.3-2.3x slower than the equivalent GEMM; below this width the convolution kernels are as fast
+GEMM_MIN_IN_CHANNELS = 1024
+
+
+class GemmConv1d(nn.Conv1d):
+    """``nn.Conv1d`` (same parameters, state-dict keys and result up to float rounding) that computes wide
+    stride-1 layers as ``addmm(bias, im2col(x), weight^T)``; other layers use the convolution kernels."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if (
+            self.in_channels < GEMM_MIN_IN_CHANNELS
+            or self.stride != (1,)
+            or self.dilation != (1,)
+            or self.groups != 1
+            or self.padding_mode != "zeros"
+            or isinstance(self.padding, str)
+            or x.dim() != 3
+        ):
+            return super().forward(x)
+        b, c, _ = x.shape
+        k, pad = self.kernel_size[0], self.padding[0]
+        xp = nn.functional.pad(x, (pad, pad)) if pad else x
+        cols = xp.unfold(2, k, 1)  # (B, C, L_out, k)
+        length = cols.shape[2]
+        cols = cols.permute(0, 2, 1, 3).reshape(b * length, c * k)
+        w = self.weight.reshape(self.out_channels, c * k)
+        y = torch.addmm(self.bias, cols, w.t()) if self.bias is not None else cols @ w.t()
+        return y.reshape(b, length, self.out_channels).permute(0, 2, 1)
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length preserving."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, n_groups: int) -> None:
         super().__init__(
-            nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
+            GemmConv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, out_channels),
             nn.Mish(),
         )
@@ -55,7 +87,7 @@ class ConditionalResidualBlock1d(nn.Module):
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, out_channels * (2 if film_scale else 1)))
         self.conv2 = Conv1dBlock(out_channels, out_channels, kernel_size, n_groups)
         self.residual_conv: nn.Module = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+            GemmConv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
