@@ -128,9 +128,9 @@ class _SyntheticLoad:
         return np.asarray(x[0, :, :16].T.float().cpu().numpy())
 
 
-def fast_precision(fast: str, device: torch.device) -> str:
-    """The FastSampler precision for ``--fast`` on ``device`` ("auto" resolved)."""
-    del device  # fp16 holds accuracy and halves the weight traffic on the CPU and on CUDA alike
+def fast_precision(fast: str) -> str:
+    """The FastSampler precision for ``--fast``; "auto" is fp16, which holds accuracy and halves the weight
+    traffic on the CPU and on CUDA alike."""
     return "fp16" if fast == "auto" else fast
 
 
@@ -138,7 +138,7 @@ def build_load(choice: str, device_name: str, fast: str) -> tuple[Any, str]:
     """The inference load ``choice`` (auto, paper or synthetic) on ``device_name`` and its description;
     module-level so that the inference child process can build it."""
     device = _device(device_name)
-    fast = fast_precision(fast, device)
+    fast = fast_precision(fast)
     if choice in ("auto", "paper"):
         try:
             return _paper_policy(device, fast)
@@ -150,8 +150,9 @@ def build_load(choice: str, device_name: str, fast: str) -> tuple[Any, str]:
     return load, "synthetic torch workload (2x ResNet-18 + 10 passes of a 512-2048 wide conv1d stack)"
 
 
-class _ChildLoad:
-    """What the inference child runs: the load, returning its chunk (the parent discards it)."""
+class _SyncedLoad:
+    """The load whose ``predict_chunk`` returns only once the device has finished (CUDA is asynchronous),
+    built in whichever process runs it (the inference child, or this one with ``--inference thread``)."""
 
     def __init__(self, choice: str, device_name: str, fast: str) -> None:
         self.load, self.description = build_load(choice, device_name, fast)
@@ -167,17 +168,14 @@ class _ChildLoad:
 class _LoadedPolicy:
     """Runs ``load.predict_chunk`` (its cost) and returns the scripted policy's chunk."""
 
-    def __init__(self, load: Any, scripted: GoToPolicy, device: torch.device) -> None:
+    def __init__(self, load: Any, scripted: GoToPolicy) -> None:
         self.load = load
         self.scripted = scripted
-        self.device = device
         self.times_s: list[float] = []
 
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         t0 = time.perf_counter()
         self.load.predict_chunk(obs)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
         self.times_s.append(time.perf_counter() - t0)
         return self.scripted.predict_chunk(obs)
 
@@ -238,14 +236,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         from farm_core.control.inference_process import ProcessChunkPolicy
 
         progress("bench control: starting the inference process")
-        child = ProcessChunkPolicy(_ChildLoad, args.load, str(device), args.fast, threads=max(1, int(args.threads)))
+        child = ProcessChunkPolicy(_SyncedLoad, args.load, str(device), args.fast, threads=max(1, int(args.threads)))
         load, load_desc = child, f"{args.load} load in a child process ({child.description})"
     elif args.load != "none":
-        load, load_desc = build_load(args.load, str(device), args.fast)
+        load = _SyncedLoad(args.load, str(device), args.fast)
+        load_desc = load.description
     policy: Any = scripted
     loaded: _LoadedPolicy | None = None
     if load is not None:
-        loaded = _LoadedPolicy(load, scripted, device)
+        loaded = _LoadedPolicy(load, scripted)
         progress("bench control: warming up the inference load")
         obs = {
             k: np.zeros((2, *s.shape), dtype=np.uint8 if s.kind == "image" else np.float32)

@@ -14,7 +14,6 @@ arguments (a checkpoint path, a config), never a live model.
 from __future__ import annotations
 
 import contextlib
-import logging
 import multiprocessing as mp
 import os
 import time
@@ -26,8 +25,6 @@ from typing import Any
 import numpy as np
 
 from farm_core.errors import FarmError
-
-log = logging.getLogger(__name__)
 
 #: seconds the child may take to import and build its policy before the start counts as failed
 START_TIMEOUT_S = 300.0

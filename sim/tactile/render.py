@@ -91,10 +91,14 @@ class Appearance:
     dot_alpha: F32
     dot_rgb: F32
 
+    def compose_f32(self) -> F32:
+        """The no-contact frame of this appearance before quantisation (HxWx3 float32, 0..255)."""
+        a = self.dot_alpha[..., None]
+        return np.asarray(self.gel_rgb * (1 - a) + self.dot_rgb * a, dtype=np.float32)
+
     def compose(self) -> U8:
         """The no-contact frame of this appearance (HxWx3 uint8 RGB)."""
-        a = self.dot_alpha[..., None]
-        return np.clip(self.gel_rgb * (1 - a) + self.dot_rgb * a, 0, 255).astype(np.uint8)
+        return np.clip(self.compose_f32(), 0, 255).astype(np.uint8)
 
 
 def load_nocontact_rgb(path: str | Path = NOCONTACT_PNG) -> U8:
@@ -192,10 +196,7 @@ class GelSightRenderer:
     def _flat(self) -> F32:
         """The no-contact image (HxWx3 float32), composed once per renderer."""
         if self._flat_img is None:
-            a = self.appearance.dot_alpha[..., None]
-            self._flat_img = np.asarray(
-                self.appearance.gel_rgb * (1 - a) + self.appearance.dot_rgb * a, dtype=np.float32
-            )
+            self._flat_img = self.appearance.compose_f32()
         return self._flat_img
 
     def _render_region(self, depth: F32, shear_px: F32 | None, box: tuple[int, int, int, int]) -> F32:
@@ -203,7 +204,7 @@ class GelSightRenderer:
         cfg, app = self.config, self.appearance
         r0, r1, c0, c1 = box
         # smooth a larger window so the blur inside the box sees the same neighbourhood as on the full image
-        pad = int(np.ceil(4 * cfg.gel_smoothing_px)) + 1 if cfg.gel_smoothing_px > 0 else 0
+        pad = _blur_reach_px(cfg.gel_smoothing_px)
         R0, R1, C0, C1 = max(0, r0 - pad), min(IMAGE_ROWS, r1 + pad), max(0, c0 - pad), min(IMAGE_COLS, c1 + pad)
         depth_px = np.clip(depth[R0:R1, C0:C1], 0.0, None) / np.float32(PIXEL_SIZE_M)
         if cfg.gel_smoothing_px > 0:
@@ -254,6 +255,11 @@ def _noise_window(rng: np.random.Generator) -> F32:
     return _noise_bank()[tile, dy : dy + IMAGE_ROWS, dx : dx + IMAGE_COLS]
 
 
+def _blur_reach_px(sigma_px: float) -> int:
+    """Pixels a Gaussian blur of ``sigma_px`` reaches (OpenCV's kernel radius is ~4 sigma), plus one."""
+    return int(np.ceil(4 * sigma_px)) + 1 if sigma_px > 0 else 0
+
+
 def _changed_box(depth: F32, shear_px: F32 | None, smoothing_px: float) -> tuple[int, int, int, int] | None:
     """Rows r0:r1 and columns c0:c1 (half-open) outside which the frame equals the no-contact image: the
     indentation grown by the smoothing's reach and the gradient's stencil, and the displaced markers."""
@@ -263,7 +269,7 @@ def _changed_box(depth: F32, shear_px: F32 | None, smoothing_px: float) -> tuple
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if rows.size == 0:
         return None
-    grow = int(np.ceil(4 * smoothing_px)) + 2 if smoothing_px > 0 else 2
+    grow = _blur_reach_px(smoothing_px) + 1  # plus the gradient's one-pixel stencil
     return (
         max(0, int(rows[0]) - grow),
         min(IMAGE_ROWS, int(rows[-1]) + 1 + grow),

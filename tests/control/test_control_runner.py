@@ -21,14 +21,9 @@ from farm_core.control.safety import SafetyConfig, SafetyLimits
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
 from farm_core.datasets.schema import ACTION_NAMES, STATE
 from farm_core.errors import ConfigurationError, DataError
+from tests.control.plant_runs import run_realtime_on_plant, start_pose
 
 DT_NS = 100_000_000  # 0.1 s
-
-
-def _start_pose() -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = (0.5, 0.0, 0.3)
-    return T
 
 
 def test_schedule_drops_actions_whose_time_has_passed_on_arrival() -> None:
@@ -61,7 +56,7 @@ def test_schedule_with_latency_and_offset() -> None:
 
 
 def _runner(policy: ChunkPolicy, cfg: RunnerConfig, variant: str = "force-aware", **rig_kw: object):  # type: ignore[no-untyped-def]
-    rig, plant = build_plant_rig(T_base_ee0=_start_pose(), **rig_kw)  # type: ignore[arg-type]
+    rig, plant = build_plant_rig(T_base_ee0=start_pose(), **rig_kw)  # type: ignore[arg-type]
     rig.connect()
     layout = ActionLayout.for_variant(variant)
     runner = PolicyRunner(rig, policy, layout, VariantObservationBuilder(variant), config=cfg)  # type: ignore[arg-type]
@@ -70,7 +65,7 @@ def _runner(policy: ChunkPolicy, cfg: RunnerConfig, variant: str = "force-aware"
 
 @pytest.mark.parametrize("latency_s", [0.0, 0.3, 0.75])
 def test_stepped_runner_never_executes_stale_actions(latency_s: float) -> None:
-    goal = _start_pose()
+    goal = start_pose()
     goal[:3, 3] = (0.6, 0.05, 0.25)
     layout = ActionLayout.for_variant("force-aware")
     policy = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-4.0)
@@ -100,7 +95,7 @@ def test_stepped_runner_never_executes_stale_actions(latency_s: float) -> None:
 
 def test_stepped_runner_counts_starvation_when_inference_is_too_slow() -> None:
     layout = ActionLayout.for_variant("tactile-aware")
-    policy = GoToPolicy(layout, _start_pose(), n_actions=4)
+    policy = GoToPolicy(layout, start_pose(), n_actions=4)
     cfg = RunnerConfig(n_action_steps=4, simulated_inference_latency_s=1.0, prefetch_margin_steps=0)
     _, plant, runner = _runner(policy, cfg, "tactile-aware")
     res = runner.run_stepped(plant.advance, duration_s=4.0)
@@ -111,26 +106,12 @@ def test_stepped_runner_counts_starvation_when_inference_is_too_slow() -> None:
 
 
 def test_realtime_runner_inference_runs_concurrently() -> None:
-    goal = _start_pose()
+    goal = start_pose()
     goal[:3, 3] = (0.55, 0.0, 0.3)
     layout = ActionLayout.for_variant("farm")
     inner = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-3.0)
     policy = DelayedPolicy(inner, 0.3)  # longer than two policy ticks
-    rig, plant = build_plant_rig(realtime=True, T_base_ee0=_start_pose())
-    rig.connect()
-    plant.start_realtime()
-    try:
-        runner = PolicyRunner(
-            rig,
-            policy,
-            layout,
-            VariantObservationBuilder("farm", force_image_fn=lambda g: np.zeros((96, 96, 3), np.uint8)),
-            config=RunnerConfig(prefetch_margin_steps=4),  # slack for a loaded test machine
-        )
-        res = runner.run_realtime(duration_s=3.0)
-    finally:
-        plant.stop()
-        rig.disconnect()
+    res, plant = run_realtime_on_plant(policy, layout, duration_s=3.0)
     assert res.reason == "duration", res.error
     assert res.chunks >= 2
     assert res.ticks_waiting_on_inference == 0
@@ -146,7 +127,7 @@ def test_realtime_runner_inference_runs_concurrently() -> None:
 
 
 def test_safety_threshold_ends_the_rollout() -> None:
-    goal = _start_pose()
+    goal = start_pose()
     goal[:3, 3] = (0.5, 0.0, 0.1)  # moving down into a "table" at z = 0.2
 
     def table(T: np.ndarray) -> np.ndarray:
@@ -155,7 +136,7 @@ def test_safety_threshold_ends_the_rollout() -> None:
 
     layout = ActionLayout.for_variant("vision-only")
     policy = GoToPolicy(layout, goal, speed_m_s=0.1, closed=1.0)
-    rig, plant = build_plant_rig(T_base_ee0=_start_pose(), wrench_fn=table, arm_max_linear_speed_m_s=0.1)
+    rig, plant = build_plant_rig(T_base_ee0=start_pose(), wrench_fn=table, arm_max_linear_speed_m_s=0.1)
     rig.connect()
     safety = SafetyLimits(SafetyConfig(max_force_n=30.0))
     runner = PolicyRunner(rig, policy, layout, VariantObservationBuilder("vision-only"), safety=safety)
@@ -169,7 +150,7 @@ def test_safety_threshold_ends_the_rollout() -> None:
 
 def test_done_callback_and_bad_chunks() -> None:
     layout = ActionLayout.for_variant("tactile-aware")
-    policy = GoToPolicy(layout, _start_pose())
+    policy = GoToPolicy(layout, start_pose())
     _, plant, runner = _runner(policy, RunnerConfig(), "tactile-aware")
     runner.done = lambda snap: snap.t_ns >= 1_000_000_000
     res = runner.run_stepped(plant.advance, duration_s=5.0)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from farm_core.control.inference_process import InferenceProcessError, ProcessChunkPolicy
-from farm_core.control.plant import build_plant_rig
-from farm_core.control.runner import ActionLayout, PolicyRunner, RunnerConfig, VariantObservationBuilder
+from farm_core.control.runner import ActionLayout
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
 from farm_core.datasets.schema import STATE
+from tests.control.plant_runs import run_realtime_on_plant, start_pose
 
 
 class FailingPolicy:
@@ -27,12 +27,6 @@ def broken_factory() -> Any:
     raise FileNotFoundError("checkpoint 'missing.safetensors' not found")
 
 
-def _pose() -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = (0.5, 0.0, 0.3)
-    return T
-
-
 def _obs() -> dict[str, np.ndarray]:
     state = np.zeros((2, 11), np.float32)
     state[:, 2:5] = (0.5, 0.0, 0.3)
@@ -43,7 +37,7 @@ def _obs() -> dict[str, np.ndarray]:
 
 def test_child_returns_the_same_chunk_as_the_policy_in_process() -> None:
     layout = ActionLayout.for_variant("farm")
-    goal = _pose()
+    goal = start_pose()
     goal[:3, 3] = (0.55, 0.02, 0.3)
     local = GoToPolicy(layout, goal, width_m=0.02, force_n=-2.0)
     with ProcessChunkPolicy(GoToPolicy, layout, goal, width_m=0.02, force_n=-2.0) as remote:
@@ -65,7 +59,7 @@ def test_policy_errors_and_start_failures_are_reported() -> None:
 
 def test_a_dead_child_fails_the_next_call_clearly() -> None:
     layout = ActionLayout.for_variant("farm")
-    remote = ProcessChunkPolicy(GoToPolicy, layout, _pose())
+    remote = ProcessChunkPolicy(GoToPolicy, layout, start_pose())
     try:
         pid = remote._proc.pid
         assert pid is not None
@@ -79,25 +73,11 @@ def test_a_dead_child_fails_the_next_call_clearly() -> None:
 
 def test_realtime_runner_with_inference_in_a_child_process() -> None:
     layout = ActionLayout.for_variant("farm")
-    goal = _pose()
+    goal = start_pose()
     goal[:3, 3] = (0.55, 0.0, 0.3)
     inner = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-3.0)
-    rig, plant = build_plant_rig(realtime=True, T_base_ee0=_pose())
     with ProcessChunkPolicy(DelayedPolicy, inner, 0.3) as remote:
-        rig.connect()
-        plant.start_realtime()
-        try:
-            runner = PolicyRunner(
-                rig,
-                remote,
-                layout,
-                VariantObservationBuilder("farm", force_image_fn=lambda g: np.zeros((96, 96, 3), np.uint8)),
-                config=RunnerConfig(prefetch_margin_steps=4),
-            )
-            res = runner.run_realtime(duration_s=2.5)
-        finally:
-            plant.stop()
-            rig.disconnect()
+        res, plant = run_realtime_on_plant(remote, layout, duration_s=2.5)
     assert res.reason == "duration", res.error
     assert res.chunks >= 2
     assert res.ticks_waiting_on_inference == 0

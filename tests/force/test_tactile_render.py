@@ -99,7 +99,9 @@ def _full_frame_reference(r: GelSightRenderer, depth_m: np.ndarray, shear_m: np.
     from sim.tactile.render import _shading
 
     cfg, app = r.config, r.appearance
-    d = cv2.GaussianBlur(np.clip(depth_m, 0, None).astype(np.float32) / np.float32(PIXEL_SIZE_M), (0, 0), 1.2)
+    d = cv2.GaussianBlur(
+        np.clip(depth_m, 0, None).astype(np.float32) / np.float32(PIXEL_SIZE_M), (0, 0), cfg.gel_smoothing_px
+    )
     shade, _ = _shading(d, cfg.lights)
     touch = np.clip(d / np.float32(cfg.contact_depth_px), 0, 1)[..., None] * cfg.contact_whitening
     gel = (app.gel_rgb + shade) * (1 - touch) + np.asarray(cfg.contact_tint_rgb, np.float32) * touch
