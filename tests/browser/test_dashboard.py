@@ -118,9 +118,13 @@ def test_by_hand_keys_discard_redo_and_stop(page: Page, served: Served, shots: P
     first = int(re.search(r"recording episode #(\d+)", page.get_by_test_id("record-status").inner_text()).group(1))  # type: ignore[union-attr]
     expect(page.get_by_test_id("record-viser-frame")).to_be_visible()
     page.locator("h2").first.click()  # focus on the dashboard, not on the embedded view
+    # the keys act once the start request has finished, as the buttons show (a key pressed while a request
+    # is in flight is ignored, so one press never runs two commands)
+    expect(page.get_by_test_id("episode-discard")).to_be_enabled()
     page.keyboard.press("ArrowLeft")  # discard and redo
     expect(page.get_by_test_id("record-status")).to_contain_text(f"recording episode #{first + 1}")
     _expect_ok(page, "discard and redo with the left-arrow key", "record-error")
+    expect(page.get_by_test_id("episode-stop")).to_be_enabled()
     page.keyboard.press("Escape")  # stop: kept, marked incomplete
     expect(page.get_by_test_id("rig-state")).to_have_text("idle")
     expect(page.get_by_test_id("record-status")).to_contain_text(f"episode #{first + 1} incomplete")

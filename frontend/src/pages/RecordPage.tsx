@@ -127,13 +127,13 @@ export function RecordPage({
         <button data-testid="episode-start" disabled={recording || act.busy} onClick={start}>
           Start episode
         </button>
-        <button data-testid="episode-save" disabled={!recording} onClick={() => finish("save")}>
+        <button data-testid="episode-save" disabled={!recording || act.busy} onClick={() => finish("save")}>
           Save (→)
         </button>
-        <button data-testid="episode-discard" disabled={!recording} onClick={() => finish("discard", true)}>
+        <button data-testid="episode-discard" disabled={!recording || act.busy} onClick={() => finish("discard", true)}>
           Discard and redo (←)
         </button>
-        <button data-testid="episode-stop" disabled={!recording} onClick={() => finish("stop")}>
+        <button data-testid="episode-stop" disabled={!recording || act.busy} onClick={() => finish("stop")}>
           Stop (Esc)
         </button>
       </div>
