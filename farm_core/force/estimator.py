@@ -149,9 +149,14 @@ def save_checkpoint(
 
 #: inference backends: "eager" (NCHW fp32), "channels_last" (NHWC fp32), "jit" (traced, frozen and
 #: optimised for inference: oneDNN conv+ReLU fusion, pre-packed weights; NHWC fp32), "bf16" (NHWC bfloat16
-#: weights and activations, fp32 output), "compile" (torch.compile, inductor)
-BACKENDS = ("eager", "channels_last", "jit", "bf16", "compile")
-DEFAULT_BACKEND = "jit"
+#: weights and activations, fp32 output), "compile" (torch.compile, inductor), "openvino" (compiled by
+#: OpenVINO for the CPU, fp32; see :mod:`farm_core.force.openvino_runner`)
+BACKENDS = ("eager", "channels_last", "jit", "bf16", "compile", "openvino")
+#: the fastest backend that stays within 1% of eager fp32 on the CPU (``farm bench feats``)
+DEFAULT_BACKEND = "openvino"
+#: backends that run only on the CPU, and what a CUDA estimator uses instead of them
+CPU_ONLY_BACKENDS = ("openvino",)
+CUDA_FALLBACK_BACKEND = "channels_last"
 
 
 class ForceEstimator:
@@ -160,7 +165,10 @@ class ForceEstimator:
     ``estimate(frame)`` takes a 240x320x3 uint8 RGB crop (``raw=True``: a raw sensor frame, FEATS
     preprocessing applied); ``estimate_batch(frames)`` a sequence of them. ``backend`` picks how the
     network runs (:data:`BACKENDS`); every backend stays within 1% of the eager fp32 computation (measured
-    by ``farm bench feats``).
+    by ``farm bench feats``). ``threads`` sets the CPU threads of the OpenVINO backend (None: torch's
+    current count); the torch backends use torch's process-wide count. Where other busy threads share the
+    cores (the simulation next to the live view), fewer threads are faster: a parallel region waits for
+    its slowest thread, and a thread that has lost its core holds up the others.
     """
 
     def __init__(
@@ -170,12 +178,15 @@ class ForceEstimator:
         device: str | torch.device = "cpu",
         backend: str = DEFAULT_BACKEND,
         input_transform: InputTransform | None = None,
+        threads: int | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise DataError(f"unknown FEATS backend '{backend}' (choose one of {', '.join(BACKENDS)})")
         self.device = torch.device(device)
+        if backend in CPU_ONLY_BACKENDS and self.device.type != "cpu":
+            backend = CUDA_FALLBACK_BACKEND
         self.backend = backend
-        self.channels_last = backend != "eager"
+        self.channels_last = backend not in ("eager", "openvino")
         self.model = model.eval().to(self.device)
         for p in self.model.parameters():
             p.requires_grad_(False)
@@ -183,6 +194,7 @@ class ForceEstimator:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.normalization = normalization
         self.input_transform = input_transform
+        self.threads = threads
         self._runner: Any = None
         self._input_dtype = torch.float32
 
@@ -194,6 +206,10 @@ class ForceEstimator:
         elif self.backend == "bf16":
             self._runner = self.model.to(torch.bfloat16)
             self._input_dtype = torch.bfloat16
+        elif self.backend == "openvino":
+            from farm_core.force.openvino_runner import OpenVinoRunner
+
+            self._runner = OpenVinoRunner(self.model, threads=self.threads or torch.get_num_threads())
         elif self.backend == "jit":
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # jit.trace is deprecated in favour of torch.compile/export
@@ -219,6 +235,7 @@ class ForceEstimator:
         norm: str | Path | None = None,
         device: str | torch.device = "cpu",
         backend: str = DEFAULT_BACKEND,
+        threads: int | None = None,
     ) -> ForceEstimator:
         """Load weights (.safetensors with its JSON config, or a FEATS .pt/.pth) and a normalisation file
         (required for .pt/.pth; for .safetensors the config next to it is used unless ``norm`` is given)."""
@@ -235,13 +252,17 @@ class ForceEstimator:
             normalization = load_normalization(cfg)
         model = FeatsUNet()
         model.load_state_dict(state, strict=True)
-        return cls(model, normalization, device=device, backend=backend, input_transform=load_input_transform(weights))
+        transform = load_input_transform(weights)
+        return cls(model, normalization, device=device, backend=backend, input_transform=transform, threads=threads)
 
-    def _prepare(self, frames: Sequence[ImageU8], raw: bool) -> torch.Tensor:
+    def _crops(self, frames: Sequence[ImageU8], raw: bool) -> list[ImageU8]:
         crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
         if self.input_transform is not None:
             crops = [self.input_transform(c) for c in crops]
-        return to_input_tensor(crops, channels_last=self.channels_last).to(self.device)
+        return crops
+
+    def _prepare(self, frames: Sequence[ImageU8], raw: bool) -> torch.Tensor:
+        return to_input_tensor(self._crops(frames, raw), channels_last=self.channels_last).to(self.device)
 
     def grids(self, x: torch.Tensor) -> torch.Tensor:
         """Network input N x 3 x 240 x 320 -> force grids N x 3 x 24 x 32 (N per cell)."""
@@ -251,7 +272,15 @@ class ForceEstimator:
         """Estimates for a batch of frames (one forward pass)."""
         if len(frames) == 0:
             return []
-        g = self.grids(self._prepare(frames, raw)).cpu().numpy().astype(np.float32)
+        if self.backend == "openvino":
+            from farm_core.force.openvino_runner import OpenVinoRunner
+
+            crops = np.stack(self._crops(frames, raw))
+            runner = self._get_runner(torch.empty(0))
+            assert isinstance(runner, OpenVinoRunner)
+            g = self.normalization.unnormalize(runner.infer_u8(crops)).astype(np.float32, copy=False)
+        else:
+            g = self.grids(self._prepare(frames, raw)).cpu().numpy().astype(np.float32)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

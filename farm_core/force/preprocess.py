@@ -95,6 +95,9 @@ class BackgroundSwap:
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
+_CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, np.float32)
+
+
 class ContactHighPass:
     """Sensor-independent input stage: the marker-free high-frequency part of the gel image.
 
@@ -129,12 +132,23 @@ class ContactHighPass:
 
     def __call__(self, frame: ImageU8) -> ImageU8:
         """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches)."""
+        # OpenCV kernels and in-place updates: the same numbers as the numpy formulation in the class
+        # docstring at a third of its time (it runs on every frame in front of the estimator)
         f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
-        gray = f.mean(axis=2)
-        local = self._blur(gray, 24.0)
-        dots = cv2.dilate((gray < self.dot_ratio * local).astype(np.uint8), self._kernel)
-        keep = (1.0 - dots.astype(np.float32))[..., None]
-        filled = self._blur(f * keep, 6.0) / np.maximum(self._blur(np.repeat(keep, 3, axis=2), 6.0), 1e-3)
-        gel = np.where(keep > 0, f, filled)
-        hp = gel - self._blur(gel, self.sigma_px)
-        return np.clip(128.0 + self.gain * hp + 0.5, 0, 255).astype(np.uint8)
+        gray = np.asarray(cv2.transform(f, _CHANNEL_MEAN), dtype=np.float32)
+        threshold = self._blur(gray, 24.0)
+        threshold *= self.dot_ratio
+        dots = cv2.dilate(cv2.compare(gray, threshold, cv2.CMP_LT), self._kernel)  # 255 on marker dots
+        keep_u8 = cv2.bitwise_not(dots)
+        keep = keep_u8.astype(np.float32)
+        keep *= 1.0 / 255.0
+        weight = self._blur(keep, 6.0)
+        np.maximum(weight, 1e-3, out=weight)
+        gel = self._blur(f * keep[..., None], 6.0)
+        gel /= weight[..., None]  # dots filled from their surroundings (normalised convolution)
+        cv2.copyTo(f, keep_u8, gel)  # off the dots, the frame itself
+        gel -= self._blur(gel, self.sigma_px)
+        gel *= self.gain
+        gel += 128.5  # mid-grey, and +0.5 so the truncating cast rounds
+        np.clip(gel, 0, 255, out=gel)
+        return gel.astype(np.uint8)

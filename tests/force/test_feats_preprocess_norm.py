@@ -116,3 +116,29 @@ def test_contact_highpass_flattens_the_gel_and_keeps_contact(gelsight_fixtures: 
     d = np.abs(pressed.astype(float) - 128).mean(axis=2)
     edge = (depth > 1e-6) & (cv2.dilate((depth > 1e-6).astype(np.uint8), np.ones((5, 5))) > 0)
     assert d[edge].mean() > d[depth <= 0].mean()
+
+
+def _highpass_reference(hp: object, frame: np.ndarray) -> np.ndarray:
+    """The contact high-pass written plainly in numpy (the formula of ContactHighPass's docstring)."""
+    blur = hp._blur  # type: ignore[attr-defined]
+    f = frame.astype(np.float32)
+    gray = f.mean(axis=2)
+    dots = cv2.dilate((gray < hp.dot_ratio * blur(gray, 24.0)).astype(np.uint8), hp._kernel)  # type: ignore[attr-defined]
+    keep = (1.0 - dots.astype(np.float32))[..., None]
+    filled = blur(f * keep, 6.0) / np.maximum(blur(np.repeat(keep, 3, axis=2), 6.0), 1e-3)
+    gel = np.where(keep > 0, f, filled)
+    out = 128.0 + hp.gain * (gel - blur(gel, hp.sigma_px)) + 0.5  # type: ignore[attr-defined]
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def test_contact_highpass_equals_the_plain_formula(gelsight_fixtures: Path) -> None:
+    from farm_core.force.preprocess import ContactHighPass
+
+    hp = ContactHighPass()
+    rng = np.random.default_rng(3)
+    for name in ("nocontact_rgb.png", "cuboid_10-2-284.png"):
+        frame = cv2.imread(str(gelsight_fixtures / name))[..., ::-1].copy()
+        noisy = np.clip(frame.astype(int) + rng.integers(-25, 26, frame.shape), 0, 255).astype(np.uint8)
+        for img in (frame, noisy):
+            diff = np.abs(hp(img).astype(int) - _highpass_reference(hp, img))
+            assert diff.max() <= 1 and (diff > 0).mean() < 1e-3

@@ -80,13 +80,26 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     cfg = json.loads((tmp_path / "sim_feats.json").read_text())
     assert set(cfg["normalization"]) == {"grid_x", "grid_y", "grid_z"}
     ForceEstimator.load(tmp_path / "sim_feats.safetensors", backend="eager")
+    # a continuation from those weights keeps the run that made them, so the chain can be reproduced
+    more = tmp_path / "continued"
+    args = ["force", "train", "--init", str(tmp_path / "sim_feats.safetensors"), "--out", str(more)]
+    args += ["--samples", "4", "--steps", "1", "--batch-size", "2", "--eval-samples", "2", "--time-limit-s", "0"]
+    assert main([*args, "--json"]) == 0
+    chained = json.loads((more / "sim_feats.json").read_text())["training"]
+    assert chained["init"] == str(tmp_path / "sim_feats.safetensors")
+    assert chained["init_training"]["steps_done"] == 2 and "fz_mae_n" in chained["init_heldout"]
 
 
 def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:
     ns = argparse.Namespace(
-        threads=2, iters=2, warmup=1, weights=str(SIM_WEIGHTS), backends="eager,jit", fixtures=str(gelsight_fixtures)
+        threads=2,
+        iters=2,
+        warmup=1,
+        weights=str(SIM_WEIGHTS),
+        backends="eager,jit,openvino",
+        fixtures=str(gelsight_fixtures),
     )
     res = feats_bench.run(ns)
     assert res["cpu"]["eager"]["max_rel_dev"] == 0.0
-    assert res["cpu"]["jit"]["within_1pct"] is True
-    assert res["ms_per_frame"] > 0 and res["fastest_within_1pct"] in ("eager", "jit")
+    assert res["cpu"]["jit"]["within_1pct"] is True and res["cpu"]["openvino"]["within_1pct"] is True
+    assert res["ms_per_frame"] > 0 and res["fastest_within_1pct"] in ("eager", "jit", "openvino")

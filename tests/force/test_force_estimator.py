@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import DataError
@@ -85,12 +87,27 @@ def test_batch_equals_single_and_raw_path(estimator: ForceEstimator, gelsight_fi
 def test_backends_stay_within_one_percent(gelsight_fixtures: Path) -> None:
     frames = [_rgb(gelsight_fixtures / "cuboid_10-2-284.png"), TactileDataGenerator(seed=9).sample().image]
     ref = ForceEstimator.load(SIM_WEIGHTS, backend="eager").estimate_batch(frames)
-    for backend in ("channels_last", "jit"):
-        got = ForceEstimator.load(SIM_WEIGHTS, backend=backend).estimate_batch(frames)
-        for g, r in zip(got, ref, strict=True):
+    for backend in ("channels_last", "jit", "openvino"):
+        est = ForceEstimator.load(SIM_WEIGHTS, backend=backend)
+        got = [*est.estimate_batch(frames), est.estimate(frames[1])]  # batch of 2, then of 1
+        for g, r in zip(got, [*ref, ref[1]], strict=True):
             assert np.abs(g.grid_n - r.grid_n).max() <= 0.01 * np.abs(r.grid_n).max()
+            assert np.abs(g.total_n - r.total_n).max() <= 0.01 * np.abs(r.total_n).max() + 1e-4
     with pytest.raises(DataError, match="unknown FEATS backend"):
         ForceEstimator.load(SIM_WEIGHTS, backend="tpu")
+
+
+def test_openvino_backend_takes_float_tensors_and_checks_shapes() -> None:
+    """The float-tensor path (``network``) of the OpenVINO backend equals eager; a wrong shape is refused."""
+    x = torch.rand(2, 3, 240, 320, generator=torch.Generator().manual_seed(0))
+    ref = ForceEstimator.load(SIM_WEIGHTS, backend="eager").network(x)
+    ov_est = ForceEstimator.load(SIM_WEIGHTS, backend="openvino")
+    got = ov_est.network(x)
+    assert got.shape == (2, 3, 24, 32)
+    assert torch.allclose(got, ref, atol=1e-4, rtol=1e-3)
+    with pytest.raises(DataError, match="expected N x 3 x 240 x 320"):
+        ov_est.network(torch.zeros(1, 3, 120, 160))
+    assert os.environ.get("OPENVINO_TELEMETRY_OPTOUT") == "1"  # never phones home (unless a user opts in)
 
 
 def test_sim_contact_to_force_through_the_pipeline(estimator: ForceEstimator) -> None:

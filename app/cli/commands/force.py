@@ -159,6 +159,13 @@ def _train(args: argparse.Namespace) -> int:
 
     model, history = train_feats(_draw_fn(args.seed, swap), norm, cfg, progress=report, model=init_model)
     history["init"] = str(args.init) if args.init else None
+    if args.init:
+        # the run that made the init weights, so the JSON keeps the whole chain that reproduces them
+        init_cfg = Path(args.init).with_suffix(".json")
+        if init_cfg.is_file():
+            prior = json.loads(init_cfg.read_text())
+            history["init_training"] = prior.get("training")
+            history["init_heldout"] = prior.get("heldout")
     estimator = ForceEstimator(model, norm, input_transform=swap)
     progress(f"force train: evaluating on {args.eval_samples} held-out samples")
     ev_imgs, ev_grids = _draw_fn(EVAL_SEED)(args.eval_samples)

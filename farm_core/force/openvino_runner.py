@@ -1,0 +1,103 @@
+"""The FEATS network compiled by OpenVINO for the CPU, in fp32.
+
+OpenVINO's CPU plugin runs these unpadded 3x3 convolutions with blocked-layout AVX2/AVX-512 kernels and
+fuses conv+ReLU and the skip concatenations; on a 2-core AVX2 machine it takes about half the time of
+PyTorch's channels-last path, with outputs equal to the eager fp32 computation up to float rounding
+(``farm bench feats`` measures both). The precision is pinned to fp32 because OpenVINO would otherwise
+pick bf16 on CPUs that have it, which moves the grids by more than the 1% the estimator promises.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from farm_core.errors import DataError
+from farm_core.force.network import INPUT_SIZE, FeatsUNet
+
+#: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
+_COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
+
+
+def openvino_available() -> bool:
+    """Whether the ``openvino`` package imports here."""
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class OpenVinoRunner:
+    """Callable like the model: N x 3 x 240 x 320 float32 tensor -> N x 3 x 24 x 32 float32 tensor; and
+    :meth:`infer_u8` on the N x 240 x 320 x 3 uint8 RGB crops themselves, with the FEATS input scaling
+    (/255, NHWC -> NCHW) done inside the compiled graph so no torch op runs (and spins its thread pool)
+    next to OpenVINO's.
+
+    The model is converted once; one compiled model per input kind and batch size is kept (batch sizes
+    are few: 1 for the live path, the training batch for evaluation). Calls are serialised because an
+    OpenVINO infer request serves one call at a time, and the estimator is shared by the view, recorder and
+    controller threads.
+    ``threads`` caps OpenVINO's CPU threads (like ``torch.set_num_threads``).
+    """
+
+    def __init__(self, model: FeatsUNet, threads: int) -> None:
+        # model conversion would otherwise start HTTPS requests to OpenVINO's usage telemetry: a lab tool
+        # does not phone home (set OPENVINO_TELEMETRY_OPTOUT=0 to allow it)
+        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
+        try:
+            import openvino as ov
+        except ImportError as err:
+            raise DataError("the 'openvino' FEATS backend needs the openvino package (pip install openvino)") from err
+        self._ov = ov
+        self._core = ov.Core()
+        example = torch.zeros(1, 3, *INPUT_SIZE)
+        with torch.no_grad():
+            self._model = ov.convert_model(model.eval(), example_input=example)
+        self._config = dict(_COMPILE_CONFIG, INFERENCE_NUM_THREADS=max(1, int(threads)))
+        self._requests: dict[tuple[bool, int], Any] = {}
+        self._lock = threading.Lock()
+
+    def _request(self, batch: int, u8: bool) -> Any:
+        req = self._requests.get((u8, batch))
+        if req is None:
+            ov = self._ov
+            model = self._model.clone()
+            model.reshape({0: [batch, 3, *INPUT_SIZE]})
+            if u8:
+                from openvino.preprocess import PrePostProcessor
+
+                ppp = PrePostProcessor(model)
+                ppp.input().tensor().set_element_type(ov.Type.u8).set_layout(ov.Layout("NHWC"))
+                ppp.input().model().set_layout(ov.Layout("NCHW"))
+                ppp.input().preprocess().convert_element_type(ov.Type.f32).scale(255.0)
+                model = ppp.build()
+            req = self._core.compile_model(model, "CPU", self._config).create_infer_request()
+            self._requests[(u8, batch)] = req
+        return req
+
+    def infer_u8(self, crops: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
+        """N x 240 x 320 x 3 uint8 RGB crops -> N x 3 x 24 x 32 float32 normalised network output."""
+        if crops.ndim != 4 or tuple(crops.shape[1:]) != (*INPUT_SIZE, 3) or crops.dtype != np.uint8:
+            raise DataError(
+                f"FEATS crops have shape {tuple(crops.shape)} {crops.dtype}, expected N x {INPUT_SIZE[0]} x "
+                f"{INPUT_SIZE[1]} x 3 uint8"
+            )
+        arr = np.ascontiguousarray(crops)
+        with self._lock:
+            out = self._request(int(arr.shape[0]), u8=True).infer({0: arr})[0]
+            return np.array(out, dtype=np.float32, copy=True)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or tuple(x.shape[1:]) != (3, *INPUT_SIZE):
+            h, w = INPUT_SIZE
+            raise DataError(f"FEATS input has shape {tuple(x.shape)}, expected N x 3 x {h} x {w}")
+        arr = np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
+        with self._lock:
+            out = self._request(int(arr.shape[0]), u8=False).infer({0: arr})[0]
+            return torch.from_numpy(np.array(out, dtype=np.float32, copy=True))
