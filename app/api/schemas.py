@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 TaskName = Literal["plant", "grape", "screw"]
 VariantName = Literal["farm", "force-aware", "tactile-aware", "vision-only"]
@@ -19,6 +19,18 @@ Notes = Field(default="", max_length=10_000)
 
 class Orm(BaseModel):
     model_config = ConfigDict(from_attributes=True)
+
+
+class Input(BaseModel):
+    """Base of request bodies: no text field may hold a NUL character, which neither file paths nor
+    PostgreSQL text take (it would fail deep inside with a server error instead of a clear 422)."""
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _no_nul(cls, value: Any) -> Any:
+        if isinstance(value, str) and "\x00" in value:
+            raise ValueError("text must not contain NUL characters (\\x00)")
+        return value
 
 
 class Health(BaseModel):
@@ -62,7 +74,7 @@ class RigStatus(BaseModel):
     live_stats: dict[str, Any] = Field(description="per-stream counts/rates/drops of the running recording")
 
 
-class EstopIn(BaseModel):
+class EstopIn(Input):
     reason: str = Field(default="emergency stop", max_length=500)
 
 
@@ -78,7 +90,7 @@ class TaskOut(Orm):
     description: str
 
 
-class SessionIn(BaseModel):
+class SessionIn(Input):
     name: str = Name
     task: TaskName
     operator: str = Field(default="expert", min_length=1, max_length=128)
@@ -97,7 +109,7 @@ class SessionOut(Orm):
 
 
 # -- episodes -------------------------------------------------------------------------------------------
-class EpisodeStart(BaseModel):
+class EpisodeStart(Input):
     session_id: DbId
     operator: str | None = Field(
         default=None, max_length=128, description="'expert' runs the scripted expert (simulation)"
@@ -122,17 +134,17 @@ class EpisodeOut(Orm):
     deleted_at: datetime | None
 
 
-class EpisodeUpdate(BaseModel):
+class EpisodeUpdate(Input):
     success: bool | None = Field(default=None, description="success label; null clears it")
     notes: str | None = Field(default=None, max_length=10_000)
 
 
-class EpisodeLabel(BaseModel):
+class EpisodeLabel(Input):
     success: bool | None
 
 
 # -- datasets -------------------------------------------------------------------------------------------
-class DatasetIn(BaseModel):
+class DatasetIn(Input):
     name: str = Name
     variant: VariantName
     episode_ids: list[DbId] | None = Field(default=None, max_length=10_000)
@@ -155,7 +167,7 @@ class DatasetOut(Orm):
 
 
 # -- jobs ------------------------------------------------------------------------------------------------
-class TrainingIn(BaseModel):
+class TrainingIn(Input):
     dataset_id: DbId
     variant: VariantName | None = Field(default=None, description="defaults to the dataset's variant")
     preset: Literal["smoke", "paper"] = "smoke"
@@ -196,14 +208,14 @@ class CheckpointOut(Orm):
     created_at: datetime
 
 
-class CheckpointIn(BaseModel):
+class CheckpointIn(Input):
     path: str = Field(min_length=1, max_length=1024)
     name: str | None = Field(default=None, max_length=256)
     variant: VariantName | None = None
 
 
 # -- deployment ------------------------------------------------------------------------------------------
-class RunIn(BaseModel):
+class RunIn(Input):
     name: str = Name
     task: TaskName
     policy: PolicyName = "checkpoint"
@@ -249,7 +261,7 @@ class RolloutOut(Orm):
     created_at: datetime
 
 
-class RolloutLabel(BaseModel):
+class RolloutLabel(Input):
     outcome: OutcomeName | None = Field(description="manual label; null falls back to the automatic outcome")
     notes: str | None = Field(default=None, max_length=10_000)
 

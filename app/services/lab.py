@@ -550,6 +550,8 @@ class Lab:
 
     def register_checkpoint(self, actor: str, path: str, name: str | None, variant: str | None) -> Checkpoint:
         """Register a checkpoint folder trained elsewhere (safetensors + JSON config)."""
+        if "\x00" in path:
+            raise InvalidRequestError("checkpoint path must not contain NUL characters")
         folder = Path(path).expanduser().resolve()
         if not find_checkpoints(folder) or folder not in find_checkpoints(folder):
             raise InvalidRequestError(f"{folder} is not a checkpoint folder (needs *.safetensors and a JSON config)")

@@ -163,6 +163,13 @@ def test_bad_requests_change_nothing(api: httpx.Client) -> None:
     assert api.post("/api/v1/episodes", json={"session_id": 999999}).status_code == 404
     assert api.post("/api/v1/episodes", json={"session_id": "x"}).status_code == 422
     assert api.post("/api/v1/sessions", json={"name": "s", "task": "juggling"}).status_code == 422
+    # a NUL character fits neither a file path nor a PostgreSQL text column: refused up front, with why
+    for path, body in (
+        ("/api/v1/sessions", {"name": "a\x00b", "task": "grape"}),
+        ("/api/v1/checkpoints", {"path": "/tmp/\x00"}),
+    ):
+        r = api.post(path, json=body)
+        assert r.status_code == 422 and "NUL" in r.text, r.text
     assert api.get("/api/v1/episodes/999999").status_code == 404
     assert api.put("/api/v1/episodes/999999/label", json={"success": True}).status_code == 404
     closed = _session(api)
