@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.db.base import utcnow
@@ -18,7 +19,12 @@ TOKEN_COOKIE = "farm_token"
 bearer_scheme = HTTPBearer(auto_error=False, description="an API token from `farm token create` or the login URL")
 
 
-def get_lab(request: Request) -> Lab:
+async def get_lab(request: Request) -> Lab:
+    """The lab service (async: a plain attribute read needs no thread-pool hop)."""
+    return _lab(request)
+
+
+def _lab(request: Request) -> Lab:
     lab: Lab = request.app.state.lab
     return lab
 
@@ -62,12 +68,20 @@ def verify_secret(lab: Lab, cache: TokenCache, secret: str, kind: str) -> Verifi
     return token
 
 
-def require_token(
+async def require_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
 ) -> VerifiedToken:
-    """Authorise the request with an api token (header or cookie); 401 otherwise."""
+    """Authorise the request with an api token (header or cookie); 401 otherwise.
+
+    A token verified within the cache's lifetime is answered on the event loop; only a cache miss goes to
+    the database, on the thread pool (a sync dependency would cost a thread-pool hop on every request,
+    which is what queues under load).
+    """
     secret = _secret(request, creds)
-    token = verify_secret(get_lab(request), request.app.state.token_cache, secret, TokenKind.api)
+    cache: TokenCache = request.app.state.token_cache
+    token = cache.get(hash_token(secret))
+    if token is None:
+        token = await run_in_threadpool(verify_secret, _lab(request), cache, secret, TokenKind.api)
     request.state.actor = token.name
     return token
 
@@ -75,9 +89,12 @@ def require_token(
 async def require_token_now(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
 ) -> VerifiedToken:
-    """As :func:`require_token`, but on the event loop (no thread-pool hop): for the emergency stop, which
-    must not queue behind other requests. A cache miss costs one indexed lookup."""
-    return require_token(request, creds)
+    """As :func:`require_token`, but entirely on the event loop, a cache miss included (one indexed
+    lookup): for the emergency stop, which must not queue behind other requests for a pool thread."""
+    secret = _secret(request, creds)
+    token = verify_secret(_lab(request), request.app.state.token_cache, secret, TokenKind.api)
+    request.state.actor = token.name
+    return token
 
 
 def require_login_token(
@@ -85,7 +102,7 @@ def require_login_token(
 ) -> VerifiedToken:
     """Authorise with a one-time login token; 401 otherwise."""
     secret = _secret(request, creds)
-    return verify_secret(get_lab(request), request.app.state.token_cache, secret, TokenKind.login)
+    return verify_secret(_lab(request), request.app.state.token_cache, secret, TokenKind.login)
 
 
 LabDep = Annotated[Lab, Depends(get_lab)]
