@@ -4,7 +4,9 @@ A task's scripted expert demonstrates in simulation, paced to real time (:class:
 person watches while recording, so every stream changes); one websocket client speaking viser's wire
 protocol (:func:`decode_frame`) counts the image updates it receives per stream. The view sends an image
 only when it differs from the last one, so a stream's fps is bounded by what the rig produces
-(``produced_fps``, the simulator's camera and tactile rates). Latency is from the sample's capture (carried
+(``produced_fps``, the simulator's camera and tactile rates) and by how often its image changes
+(``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``: received + unchanged).
+The targets are checked on ``fps``, the images actually received. Latency is from the sample's capture (carried
 from the device clock to the host clock) to the arrival at the client of the newest update sent before it.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
 because other programs share the machine, the report also gives the machine's load, the share of a core a
@@ -290,10 +292,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 sends = [s for s in view.stats[name].sends if s[0] >= start_ns - 1_000_000_000]
                 lat = latencies_ms(got, sends)
                 in_window = [x for x in view.stats[name].sends if start_ns <= x[0] <= end_ns]
+                same = [t for t in view.stats[name].unchanged if start_ns <= t <= end_ns]
                 streams[name] = {
                     "fps": len(got) / elapsed,
                     # new images the view had to send (an image equal to the last one is not sent again)
                     "sent_fps": len(in_window) / elapsed,
+                    # samples whose image equalled the one the client already showed (not sent)
+                    "unchanged_fps": len(same) / elapsed,
+                    # the rate at which the client's image was brought up to date: received + unchanged
+                    "current_fps": (len(got) + len(same)) / elapsed,
                     "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
                     "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,
                     "received": len(got),

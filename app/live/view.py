@@ -153,10 +153,13 @@ class LiveViewConfig:
 @dataclass
 class StreamStats:
     """Per image stream: updates sent, and for the recent ones (host monotonic ns) when each was sent and
-    when its sample was captured (the sample's age on the device clock, carried over to the host clock)."""
+    when its sample was captured (the sample's age on the device clock, carried over to the host clock);
+    ``unchanged``: when a new sample's image equalled the one last sent, so the browser already showed it
+    and nothing was sent."""
 
     sent: int = 0
     sends: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=4096))
+    unchanged: deque[int] = field(default_factory=lambda: deque(maxlen=4096))
 
 
 @dataclass(frozen=True)
@@ -520,6 +523,7 @@ class LiveView:
         """Send ``img`` on ``stream`` unless it equals the last one sent (nothing to encode or send then)."""
         last = self._last_pushed.get(stream)
         if last is not None and last.shape == img.shape and np.array_equal(last, img):
+            self._mark_unchanged(stream)
             return False
         handle.image = img
         self._last_pushed[stream] = img
@@ -529,6 +533,10 @@ class LiveView:
             st.sent += 1
             st.sends.append((host_now, host_now - max(0, now_ns - capture_ns)))
         return True
+
+    def _mark_unchanged(self, stream: str) -> None:
+        with self._lock:
+            self.stats[stream].unchanged.append(time.monotonic_ns())
 
     def _update_wrist(self, wait_s: float) -> None:
         """Send the next wrist-camera frame, waiting up to ``wait_s`` for it (the display width at most)."""
@@ -652,12 +660,20 @@ class LiveView:
             return
         self._last_fz = fz
         last = self._last_grid
-        if self.server.get_clients() and (last is None or not np.array_equal(last, grid)):
-            self._last_grid = grid
-            sx, sy, nz = colorize_grid(grid, self.config.force_ranges)
-            now_ns = rig.clock.now_ns()
-            for handle, name, img in ((self._fx, "shear_x", sx), (self._fy, "shear_y", sy), (self._fz, "normal_z", nz)):
-                self._push(handle, name, img, frame.t_ns, now_ns)
+        if self.server.get_clients():
+            if last is None or not np.array_equal(last, grid):
+                self._last_grid = grid
+                sx, sy, nz = colorize_grid(grid, self.config.force_ranges)
+                now_ns = rig.clock.now_ns()
+                for handle, name, img in (
+                    (self._fx, "shear_x", sx),
+                    (self._fy, "shear_y", sy),
+                    (self._fz, "normal_z", nz),
+                ):
+                    self._push(handle, name, img, frame.t_ns, now_ns)
+            else:
+                for name in ("shear_x", "shear_y", "normal_z"):
+                    self._mark_unchanged(name)
         with self._lock:
             controller = self._controller if self._controller_rig is rig else None
         target_force = 0.0

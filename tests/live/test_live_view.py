@@ -76,6 +76,8 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path) -
         finally:
             client.close()
         assert all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS)
+        # nothing touches the pad: every force grid after the first is zero again, recorded as unchanged
+        assert all(view.stats[k].unchanged for k in ("shear_x", "shear_y", "normal_z"))
         assert view.force_source.kind == "ground truth"
         assert "no FEATS weights" in view.force_source.detail
         # without a browser the view sends nothing
