@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ref = [ref_est.estimate(f).grid_n for f in frames]
     cpu: dict[str, Any] = {}
     for b in backends:
-        est = ForceEstimator.load(args.weights, backend=b)
+        est = ForceEstimator.load(args.weights, backend=b, threads=args.threads)
         cpu[b], _ = _measure(est, frames, ref, args)
     ok = {b: r for b, r in cpu.items() if r.get("within_1pct")}
     best = min(ok, key=lambda b: ok[b]["ms_per_frame_network"]) if ok else None

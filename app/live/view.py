@@ -29,7 +29,6 @@ import contextlib
 import importlib.util
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -101,18 +100,6 @@ class RigOnlyRuntime:
         return IdleSnapshot()
 
 
-#: the view's FEATS estimator leaves this many cores to the rest of the lab (simulation, control loop,
-#: web server) and uses at most FEATS_MAX_THREADS
-FEATS_SPARE_CORES = 1
-FEATS_MAX_THREADS = 4
-
-
-def feats_threads_for_this_machine() -> int:
-    """CPU threads for the live view's FEATS estimator: the cores minus :data:`FEATS_SPARE_CORES`, at least
-    one and at most :data:`FEATS_MAX_THREADS`."""
-    return max(1, min(FEATS_MAX_THREADS, (os.cpu_count() or 1) - FEATS_SPARE_CORES))
-
-
 @dataclass(frozen=True)
 class LiveViewConfig:
     """Rates, sizes and limits of the live view (rates in Hz, times in s)."""
@@ -136,7 +123,7 @@ class LiveViewConfig:
     feats_weights: Path | None = None
     #: load the FEATS pipeline at all (False: always show the simulator's ground truth)
     use_feats: bool = True
-    #: CPU threads of the view's FEATS estimator (None: feats_threads_for_this_machine())
+    #: CPU threads of the view's FEATS estimator (None: farm_core.force.estimator.default_threads())
     feats_threads: int | None = None
     weights_poll_s: float = 10.0
     #: hand control: nudge step of the buttons, slider ranges
@@ -578,8 +565,7 @@ class LiveView:
                     from farm_core.force.estimator import ForceEstimator
                     from farm_core.force.pipeline import TactileForcePipeline
 
-                    threads = self.config.feats_threads or feats_threads_for_this_machine()
-                    pipe = TactileForcePipeline(ForceEstimator.load(w, threads=threads))
+                    pipe = TactileForcePipeline(ForceEstimator.load(w, threads=self.config.feats_threads))
                     pipe(TactileFrame(t_ns=0, image=np.zeros((240, 320, 3), np.uint8)))  # trace/JIT now
                 except Exception as err:  # a broken estimator must not stop the view
                     log.warning("live view shows ground-truth force: FEATS failed to load from %s: %s", w, err)

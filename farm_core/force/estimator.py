@@ -9,6 +9,7 @@ Sign convention (FEATS): channels (shear x, shear y, normal z); normal z is nega
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -154,6 +155,20 @@ def save_checkpoint(
 BACKENDS = ("eager", "channels_last", "jit", "bf16", "compile", "openvino")
 #: the fastest backend that stays within 1% of eager fp32 on the CPU (``farm bench feats``)
 DEFAULT_BACKEND = "openvino"
+#: an estimator's default CPU threads (OpenVINO backend) leave this many cores to the rest of the lab
+#: (simulation, control loop, web server, recorder) and are at most DEFAULT_MAX_THREADS
+SPARE_CORES = 1
+DEFAULT_MAX_THREADS = 4
+
+
+def default_threads() -> int:
+    """CPU threads of an estimator not told otherwise: the cores minus :data:`SPARE_CORES`, at least one
+    and at most :data:`DEFAULT_MAX_THREADS`. On a machine whose other cores are busy, fewer threads are
+    faster: a parallel region waits for its slowest thread, and a thread that lost its core holds up the
+    rest (OpenVINO with 2 threads next to one busy core: 59 ms median, 130 ms p95; with 1 thread: 36 ms)."""
+    return max(1, min(DEFAULT_MAX_THREADS, (os.cpu_count() or 1) - SPARE_CORES))
+
+
 #: backends that run only on the CPU, and what a CUDA estimator uses instead of them
 CPU_ONLY_BACKENDS = ("openvino",)
 CUDA_FALLBACK_BACKEND = "channels_last"
@@ -165,10 +180,8 @@ class ForceEstimator:
     ``estimate(frame)`` takes a 240x320x3 uint8 RGB crop (``raw=True``: a raw sensor frame, FEATS
     preprocessing applied); ``estimate_batch(frames)`` a sequence of them. ``backend`` picks how the
     network runs (:data:`BACKENDS`); every backend stays within 1% of the eager fp32 computation (measured
-    by ``farm bench feats``). ``threads`` sets the CPU threads of the OpenVINO backend (None: torch's
-    current count); the torch backends use torch's process-wide count. Where other busy threads share the
-    cores (the simulation next to the live view), fewer threads are faster: a parallel region waits for
-    its slowest thread, and a thread that has lost its core holds up the others.
+    by ``farm bench feats``). ``threads`` sets the CPU threads of the OpenVINO backend (None:
+    :func:`default_threads`); the torch backends use torch's process-wide count.
     """
 
     def __init__(
@@ -209,7 +222,7 @@ class ForceEstimator:
         elif self.backend == "openvino":
             from farm_core.force.openvino_runner import OpenVinoRunner
 
-            self._runner = OpenVinoRunner(self.model, threads=self.threads or torch.get_num_threads())
+            self._runner = OpenVinoRunner(self.model, threads=self.threads or default_threads())
         elif self.backend == "jit":
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # jit.trace is deprecated in favour of torch.compile/export

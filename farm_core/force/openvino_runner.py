@@ -18,7 +18,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
-from farm_core.force.network import INPUT_SIZE, FeatsUNet
+from farm_core.force.network import INPUT_SIZE, OUTPUT_SIZE, FeatsUNet
 
 #: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
 _COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
@@ -39,9 +39,10 @@ class OpenVinoRunner:
     (/255, NHWC -> NCHW) done inside the compiled graph so no torch op runs (and spins its thread pool)
     next to OpenVINO's.
 
-    The model is converted once; one compiled model per input kind and batch size is kept (batch sizes
-    are few: 1 for the live path, the training batch for evaluation). Calls are serialised because an
-    OpenVINO infer request serves one call at a time, and the estimator is shared by the view, recorder and
+    The model is converted and compiled once per input kind, for batch 1; a batch runs frame by frame
+    (on the CPU a batch is no faster per frame, and the recorder's batches come in every size, each of
+    which would otherwise cost a compilation of about a second). Calls are serialised because an OpenVINO
+    infer request serves one call at a time, and the estimator is shared by the view, recorder and
     controller threads.
     ``threads`` caps OpenVINO's CPU threads (like ``torch.set_num_threads``).
     """
@@ -60,15 +61,14 @@ class OpenVinoRunner:
         with torch.no_grad():
             self._model = ov.convert_model(model.eval(), example_input=example)
         self._config = dict(_COMPILE_CONFIG, INFERENCE_NUM_THREADS=max(1, int(threads)))
-        self._requests: dict[tuple[bool, int], Any] = {}
+        self._requests: dict[bool, Any] = {}
         self._lock = threading.Lock()
 
-    def _request(self, batch: int, u8: bool) -> Any:
-        req = self._requests.get((u8, batch))
+    def _request(self, u8: bool) -> Any:
+        req = self._requests.get(u8)
         if req is None:
             ov = self._ov
             model = self._model.clone()
-            model.reshape({0: [batch, 3, *INPUT_SIZE]})
             if u8:
                 from openvino.preprocess import PrePostProcessor
 
@@ -78,8 +78,16 @@ class OpenVinoRunner:
                 ppp.input().preprocess().convert_element_type(ov.Type.f32).scale(255.0)
                 model = ppp.build()
             req = self._core.compile_model(model, "CPU", self._config).create_infer_request()
-            self._requests[(u8, batch)] = req
+            self._requests[u8] = req
         return req
+
+    def _run(self, arr: npt.NDArray[Any], u8: bool) -> npt.NDArray[np.float32]:
+        out = np.empty((arr.shape[0], 3, *OUTPUT_SIZE), np.float32)
+        with self._lock:
+            req = self._request(u8)
+            for i in range(arr.shape[0]):
+                out[i] = req.infer({0: arr[i : i + 1]})[0][0]
+        return out
 
     def infer_u8(self, crops: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
         """N x 240 x 320 x 3 uint8 RGB crops -> N x 3 x 24 x 32 float32 normalised network output."""
@@ -88,16 +96,11 @@ class OpenVinoRunner:
                 f"FEATS crops have shape {tuple(crops.shape)} {crops.dtype}, expected N x {INPUT_SIZE[0]} x "
                 f"{INPUT_SIZE[1]} x 3 uint8"
             )
-        arr = np.ascontiguousarray(crops)
-        with self._lock:
-            out = self._request(int(arr.shape[0]), u8=True).infer({0: arr})[0]
-            return np.array(out, dtype=np.float32, copy=True)
+        return self._run(np.ascontiguousarray(crops), u8=True)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or tuple(x.shape[1:]) != (3, *INPUT_SIZE):
             h, w = INPUT_SIZE
             raise DataError(f"FEATS input has shape {tuple(x.shape)}, expected N x 3 x {h} x {w}")
         arr = np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
-        with self._lock:
-            out = self._request(int(arr.shape[0]), u8=False).infer({0: arr})[0]
-            return torch.from_numpy(np.array(out, dtype=np.float32, copy=True))
+        return torch.from_numpy(self._run(arr, u8=False))

@@ -108,14 +108,34 @@ class ContactHighPass:
     adds (shading at the indentation's slopes, object texture), so an estimator trained on one sensor's
     look reads another's. Marker motion is removed with the markers, so shear is not observable through
     this stage.
+
+    ``position_code`` (grey levels) adds two fixed ramps, red from left to right and green from top to
+    bottom, each spanning +-``position_code``: the image's position on the pad, which the high-pass takes
+    away with the illumination. FEATS's unpadded U-Net is translation equivariant and its 24x32 output
+    cells sit at the centre 52x132 of its 240x320 input while each labels a tenth of the whole pad, so
+    without a cue to where it is, a cell cannot tell which part of the pad it is to report (the raw
+    GelSight frame carries that cue in its illumination field). 0 turns the code off (older checkpoints).
     """
 
-    def __init__(self, sigma_px: float = 12.0, gain: float = 3.0, dot_ratio: float = 0.85, dot_grow_px: int = 4):
+    def __init__(
+        self,
+        sigma_px: float = 12.0,
+        gain: float = 3.0,
+        dot_ratio: float = 0.85,
+        dot_grow_px: int = 4,
+        position_code: float = 0.0,
+    ):
         self.sigma_px = float(sigma_px)
         self.gain = float(gain)
         self.dot_ratio = float(dot_ratio)
         self.dot_grow_px = int(dot_grow_px)
+        self.position_code = float(position_code)
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dot_grow_px + 1, 2 * dot_grow_px + 1))
+        h, w = CROP_WH[1], CROP_WH[0]
+        code = np.zeros((h, w, 3), np.float32)
+        code[..., 0] = np.linspace(-1.0, 1.0, w, dtype=np.float32)[None, :]
+        code[..., 1] = np.linspace(-1.0, 1.0, h, dtype=np.float32)[:, None]
+        self._offset = 128.5 + self.position_code * code  # +0.5 so the truncating cast rounds
 
     def to_dict(self) -> dict[str, float]:
         return {
@@ -123,6 +143,7 @@ class ContactHighPass:
             "gain": self.gain,
             "dot_ratio": self.dot_ratio,
             "dot_grow_px": self.dot_grow_px,
+            "position_code": self.position_code,
         }
 
     def _blur(self, img: npt.NDArray[np.float32], sigma: float) -> npt.NDArray[np.float32]:
@@ -149,6 +170,6 @@ class ContactHighPass:
         cv2.copyTo(f, keep_u8, gel)  # off the dots, the frame itself
         gel -= self._blur(gel, self.sigma_px)
         gel *= self.gain
-        gel += 128.5  # mid-grey, and +0.5 so the truncating cast rounds
+        gel += self._offset  # mid-grey (and the position code)
         np.clip(gel, 0, 255, out=gel)
         return gel.astype(np.uint8)

@@ -142,3 +142,16 @@ def test_contact_highpass_equals_the_plain_formula(gelsight_fixtures: Path) -> N
         for img in (frame, noisy):
             diff = np.abs(hp(img).astype(int) - _highpass_reference(hp, img))
             assert diff.max() <= 1 and (diff > 0).mean() < 1e-3
+
+
+def test_contact_highpass_position_code_marks_where_on_the_pad(gelsight_fixtures: Path) -> None:
+    """The ramps tell the (translation-equivariant) network where it is: red grows left to right, green
+    top to bottom, by twice the code; blue, and everything with the code off, stays as before."""
+    from farm_core.force.preprocess import ContactHighPass
+
+    frame = cv2.imread(str(gelsight_fixtures / "nocontact_rgb.png"))[..., ::-1].copy()
+    plain, coded = ContactHighPass()(frame).astype(float), ContactHighPass(position_code=40.0)(frame).astype(float)
+    assert abs((coded[:, -8:, 0].mean() - coded[:, :8, 0].mean()) - 80.0) < 8.0
+    assert abs((coded[-8:, :, 1].mean() - coded[:8, :, 1].mean()) - 80.0) < 8.0
+    assert np.array_equal(coded[..., 2], plain[..., 2])
+    assert ContactHighPass(position_code=40.0).to_dict()["position_code"] == 40.0

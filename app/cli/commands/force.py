@@ -28,6 +28,8 @@ DEFAULT_STEPS = 4000
 DEFAULT_EVAL_SAMPLES = 200
 DEFAULT_TIME_LIMIT_S = 1500.0
 TRAIN_SEED = 0
+#: grey levels of the position code the sim-trained estimator's input stage adds (ContactHighPass)
+DEFAULT_POSITION_CODE = 48.0
 EVAL_SEED = 12345
 
 
@@ -62,6 +64,12 @@ def register(sub: Any) -> None:
         "--init", default=None, help="start from these weights (.safetensors with its JSON) instead of scratch"
     )
     tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
+    tr.add_argument(
+        "--position-code",
+        type=float,
+        default=DEFAULT_POSITION_CODE,
+        help="grey levels of the input stage's position ramps (0: none; ignored with --init, which keeps its own)",
+    )
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
 
@@ -129,11 +137,14 @@ def _train(args: argparse.Namespace) -> int:
     progress(f"force train: pilot draw for the normalisation (pid {os.getpid()})")
     from farm_core.force.preprocess import ContactHighPass
 
-    swap = ContactHighPass()  # sensor-independent input stage, stored in the checkpoint config
+    # sensor-independent input stage, stored in the checkpoint config
+    swap = ContactHighPass(position_code=args.position_code)
     init_model = None
     if args.init:
         init = ForceEstimator.load(args.init, backend="eager")
         init_model, norm = init.model.float(), init.normalization
+        if isinstance(init.input_transform, ContactHighPass):
+            swap = init.input_transform  # the stage the init weights were trained with
         for p in init_model.parameters():
             p.requires_grad_(True)
     else:
