@@ -28,8 +28,9 @@ DEFAULT_STEPS = 4000
 DEFAULT_EVAL_SAMPLES = 200
 DEFAULT_TIME_LIMIT_S = 1500.0
 TRAIN_SEED = 0
-#: grey levels of the position code the sim-trained estimator's input stage adds (ContactHighPass)
-DEFAULT_POSITION_CODE = 48.0
+#: grey levels of the position code the input stage adds (ContactHighPass); 0 reproduces the shipped
+#: weights, which were trained without it
+DEFAULT_POSITION_CODE = 0.0
 EVAL_SEED = 12345
 
 
