@@ -562,11 +562,11 @@ class LiveView:
             elif failed_mtime != w.stat().st_mtime:
                 mtime = w.stat().st_mtime
                 try:
-                    from farm_core.force.estimator import ForceEstimator
+                    from farm_core.force.estimator import shared_estimator
                     from farm_core.force.pipeline import TactileForcePipeline
 
-                    pipe = TactileForcePipeline(ForceEstimator.load(w, threads=self.config.feats_threads))
-                    pipe(TactileFrame(t_ns=0, image=np.zeros((240, 320, 3), np.uint8)))  # trace/JIT now
+                    # the recorder's estimator too: built (and warmed up) once per process
+                    pipe = TactileForcePipeline(shared_estimator(w, threads=self.config.feats_threads))
                 except Exception as err:  # a broken estimator must not stop the view
                     log.warning("live view shows ground-truth force: FEATS failed to load from %s: %s", w, err)
                     failed_mtime = mtime

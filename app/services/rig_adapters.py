@@ -310,14 +310,22 @@ def repair_interrupted_episode(folder: Path) -> EpisodeFiles | None:
 
 
 def preload_policy_stack() -> None:
-    """Import torch and diffusers now. Deployment runs load them in a worker thread; doing that for the
-    first time while the simulated rig renders through Mesa's EGL crashes the process (triton's and Mesa's
-    LLVM collide), so the server loads them before the rig starts."""
+    """Import torch and diffusers now, and build the shared FEATS estimator. Deployment runs load them in a
+    worker thread; doing that for the first time while the simulated rig renders through Mesa's EGL
+    crashes the process (triton's and Mesa's LLVM collide), so the server loads them before the rig
+    starts. The estimator's backend takes seconds to build; built here, no episode start waits for it."""
     for name in ("torch", "diffusers"):
         try:
             importlib.import_module(name)
         except ImportError as err:
             log.info("policy stack not preloaded (%s): %s", name, err)
+    try:
+        from farm_core.force.estimator import SIM_WEIGHTS, shared_estimator
+
+        if SIM_WEIGHTS.is_file():
+            shared_estimator(SIM_WEIGHTS)
+    except Exception as err:  # the recorder reports a missing estimator itself when it needs one
+        log.warning("FEATS estimator not preloaded: %s", err)
 
 
 @dataclass

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
-from farm_core.force.network import FeatsUNet, check_state_dict
+from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
 from farm_core.force.preprocess import (
     BackgroundSwap,
@@ -209,11 +210,25 @@ class ForceEstimator:
         self.input_transform = input_transform
         self.threads = threads
         self._runner: Any = None
+        self._runner_lock = threading.Lock()
         self._input_dtype = torch.float32
+
+    def warm_up(self) -> ForceEstimator:
+        """Build the backend now (trace, convert, compile: up to seconds), not on the first frame."""
+        self._get_runner(torch.zeros(1, 3, *INPUT_SIZE, device=self.device))
+        return self
 
     def _get_runner(self, x: torch.Tensor) -> Any:
         if self._runner is not None:
             return self._runner
+        with self._runner_lock:  # threads sharing the estimator build it once
+            if self._runner is None:
+                self._build_runner(x)
+        return self._runner
+
+    def _build_runner(self, x: torch.Tensor) -> None:
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         if self.backend in ("eager", "channels_last"):
             self._runner = self.model
         elif self.backend == "bf16":
@@ -231,7 +246,6 @@ class ForceEstimator:
                 self._runner = torch.jit.optimize_for_inference(frozen) if self.device.type == "cpu" else frozen
         else:  # compile
             self._runner = torch.compile(self.model, dynamic=False)
-        return self._runner
 
     def network(self, x: torch.Tensor) -> torch.Tensor:
         """Raw (normalised) network output N x 3 x 24 x 32 float32 for input N x 3 x 240 x 320."""
@@ -300,3 +314,32 @@ class ForceEstimator:
     def estimate(self, frame: ImageU8, raw: bool = False) -> ForceEstimate:
         """Estimate for one frame (240x320x3 uint8 RGB crop; ``raw=True`` for a raw sensor frame)."""
         return self.estimate_batch([frame], raw=raw)[0]
+
+
+_SHARED: dict[tuple[str, float, str | None, str, int | None], ForceEstimator] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_estimator(
+    weights: str | Path = SIM_WEIGHTS,
+    norm: str | Path | None = None,
+    backend: str = DEFAULT_BACKEND,
+    threads: int | None = None,
+) -> ForceEstimator:
+    """The process's one CPU estimator for these weights (and their modification time), normalisation,
+    backend and threads, loaded and warmed up on first use.
+
+    The recorder (a new pipeline per episode), the live view and the controller share it, so the backend
+    is built once per process rather than at every episode start (OpenVINO's conversion takes about two
+    seconds of mostly Python work, which would otherwise hold up the web server each time). Calls are
+    thread-safe.
+    """
+    p = Path(weights).resolve()
+    mtime = p.stat().st_mtime if p.is_file() else -1.0
+    key = (str(p), mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads)
+    with _SHARED_LOCK:
+        est = _SHARED.get(key)
+        if est is None:
+            est = ForceEstimator.load(p, norm, backend=backend, threads=threads).warm_up()
+            _SHARED[key] = est
+        return est

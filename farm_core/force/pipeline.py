@@ -11,7 +11,7 @@ import numpy.typing as npt
 
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import DataError
-from farm_core.force.estimator import ForceEstimate, ForceEstimator
+from farm_core.force.estimator import ForceEstimate, ForceEstimator, shared_estimator
 from farm_core.force.force_image import ForceImageConfig, force_image
 
 
@@ -41,7 +41,8 @@ class TactileForce:
 
 class TactileForcePipeline:
     """Callable on :class:`TactileFrame` (or a batch of them). ``raw=True`` when the frames are raw sensor
-    frames rather than the FEATS 320x240 crop. Defaults: the shipped sim-trained estimator."""
+    frames rather than the FEATS 320x240 crop. Defaults: the shipped sim-trained estimator, shared by
+    every pipeline of the process (:func:`farm_core.force.estimator.shared_estimator`)."""
 
     def __init__(
         self,
@@ -49,7 +50,7 @@ class TactileForcePipeline:
         image_config: ForceImageConfig | None = None,
         raw: bool = False,
     ) -> None:
-        self.estimator = estimator or ForceEstimator.load()
+        self.estimator = estimator or shared_estimator()
         self.image_config = image_config or ForceImageConfig()
         self.raw = raw
 

@@ -125,3 +125,14 @@ def test_sim_contact_to_force_through_the_pipeline(estimator: ForceEstimator) ->
     assert np.array_equal(out.force_image, force_image(out.estimate.grid_n))
     with pytest.raises(DataError, match="no image"):
         pipe(TactileFrame(t_ns=0, image=None))
+
+
+def test_pipelines_share_one_warmed_up_estimator() -> None:
+    """Every default pipeline of a process (one per recorded episode) uses the same, already built
+    estimator: no episode start pays for the backend's conversion again."""
+    from farm_core.force.estimator import shared_estimator
+
+    a, b = TactileForcePipeline(), TactileForcePipeline()
+    assert a.estimator is b.estimator is shared_estimator(SIM_WEIGHTS)
+    assert a.estimator._runner is not None  # built when first shared
+    assert shared_estimator(SIM_WEIGHTS, threads=1) is not a.estimator  # other settings, another one
