@@ -35,6 +35,7 @@ from websockets.asyncio.client import ClientConnection, connect
 
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
+from farm_core.force.estimator import default_threads
 
 #: the targets of issue 9 (one client, each image stream)
 TARGET_FPS = 25.0
@@ -51,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-height", type=int, default=480)
     parser.add_argument(
         "--no-feats", action="store_true", help="show the simulator's ground-truth force even when FEATS weights exist"
+    )
+    parser.add_argument(
+        "--feats-threads",
+        type=int,
+        default=None,
+        help="CPU threads of the view's FEATS estimator (default: the estimator's, the cores minus one)",
     )
 
 
@@ -255,7 +262,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         base_cpu = (_cpu_s(proc) - c0) / (time.monotonic() - t0)
 
         before_view = {t.id for t in proc.threads()}  # the simulation's and the main thread
-        view = LiveView(RigOnlyRuntime(rig), LiveViewConfig(port=args.port or 0, use_feats=not args.no_feats))
+        view_cfg = LiveViewConfig(
+            port=args.port or 0, use_feats=not args.no_feats, feats_threads=getattr(args, "feats_threads", None)
+        )
+        view = LiveView(RigOnlyRuntime(rig), view_cfg)
         try:
             arrivals, on_message = image_arrivals(view)
             client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
@@ -323,6 +333,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "seconds": args.seconds,
         "camera_resolution": [args.camera_width, args.camera_height],
         "force_source": force_source,
+        "feats_threads": view_cfg.feats_threads or default_threads(),
         "streams": streams,
         "server_cpu_baseline_cores": base_cpu,
         "server_cpu_streaming_cores": view_cpu,

@@ -1,0 +1,33 @@
+"""`farm bench stream` end to end, briefly: an expert demonstrates in simulation, one websocket client
+counts what the live view delivers."""
+
+from __future__ import annotations
+
+import argparse
+
+from app.bench import stream as stream_bench
+from app.live.view import IMAGE_STREAMS
+
+
+def test_stream_bench_reports_every_stream_with_its_rates() -> None:
+    args = argparse.Namespace(
+        seconds=2.0,
+        baseline_seconds=1.0,
+        warmup_seconds=1.0,
+        port=0,
+        task="grape",
+        camera_width=212,
+        camera_height=120,
+        no_feats=True,
+        feats_threads=1,
+    )
+    res = stream_bench.run(args)
+    assert set(res["streams"]) == set(IMAGE_STREAMS)
+    assert res["feats_threads"] == 1 and res["force_source"].startswith("simulator ground truth")
+    for name in ("wrist", "tactile"):
+        s = res["streams"][name]
+        assert s["received"] > 0 and s["p95_latency_ms"] is not None and s["p95_latency_ms"] > 0
+    for s in res["streams"].values():
+        # what the client was kept current with is what it received plus what it already showed
+        assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9
+    assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
