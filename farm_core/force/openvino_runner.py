@@ -1,7 +1,7 @@
 """The FEATS network compiled by OpenVINO for the CPU, in fp32.
 
 OpenVINO's CPU plugin runs these unpadded 3x3 convolutions with blocked-layout AVX2/AVX-512 kernels and
-fuses conv+ReLU and the skip concatenations; on a 2-core AVX2 machine it takes about half the time of
+fuses conv+ReLU and the skip concatenations; on a 2-core AVX2 machine it takes 0.5-0.7x the time of
 PyTorch's channels-last path, with outputs equal to the eager fp32 computation up to float rounding
 (``farm bench feats`` measures both). The precision is pinned to fp32 because OpenVINO would otherwise
 pick bf16 on CPUs that have it, which moves the grids by more than the 1% the estimator promises.
@@ -22,15 +22,6 @@ from farm_core.force.network import INPUT_SIZE, OUTPUT_SIZE, FeatsUNet
 
 #: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
 _COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
-
-
-def openvino_available() -> bool:
-    """Whether the ``openvino`` package imports here."""
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 class OpenVinoRunner:
