@@ -262,9 +262,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         base_cpu = (_cpu_s(proc) - c0) / (time.monotonic() - t0)
 
         before_view = {t.id for t in proc.threads()}  # the simulation's and the main thread
-        view_cfg = LiveViewConfig(
-            port=args.port or 0, use_feats=not args.no_feats, feats_threads=getattr(args, "feats_threads", None)
-        )
+        view_cfg = LiveViewConfig(port=args.port or 0, use_feats=not args.no_feats, feats_threads=args.feats_threads)
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
         try:
             arrivals, on_message = image_arrivals(view)

@@ -215,15 +215,16 @@ class ForceEstimator:
 
     def warm_up(self) -> ForceEstimator:
         """Build the backend now (trace, convert, compile: up to seconds), not on the first frame."""
-        self._get_runner(torch.zeros(1, 3, *INPUT_SIZE, device=self.device))
+        self._get_runner()
         return self
 
-    def _get_runner(self, x: torch.Tensor) -> Any:
+    def _get_runner(self, x: torch.Tensor | None = None) -> Any:
+        """The built backend; ``x`` is an example input for tracing (default: a zero frame)."""
         if self._runner is not None:
             return self._runner
         with self._runner_lock:  # threads sharing the estimator build it once
             if self._runner is None:
-                self._build_runner(x)
+                self._build_runner(x if x is not None else torch.zeros(1, 3, *INPUT_SIZE, device=self.device))
         return self._runner
 
     def _build_runner(self, x: torch.Tensor) -> None:
@@ -299,13 +300,9 @@ class ForceEstimator:
         """Estimates for a batch of frames (one forward pass)."""
         if len(frames) == 0:
             return []
-        if self.backend == "openvino":
-            from farm_core.force.openvino_runner import OpenVinoRunner
-
-            crops = np.stack(self._crops(frames, raw))
-            runner = self._get_runner(torch.empty(0))
-            assert isinstance(runner, OpenVinoRunner)
-            g = self.normalization.unnormalize(runner.infer_u8(crops)).astype(np.float32, copy=False)
+        if self.backend == "openvino":  # the uint8 crops go into the compiled graph as they are
+            out = self._get_runner().infer_u8(np.stack(self._crops(frames, raw)))
+            g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
         else:
             g = self.grids(self._prepare(frames, raw)).cpu().numpy().astype(np.float32)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)

@@ -111,10 +111,11 @@ class ContactHighPass:
 
     ``position_code`` (grey levels) adds two fixed ramps, red from left to right and green from top to
     bottom, each spanning +-``position_code``: the image's position on the pad, which the high-pass takes
-    away with the illumination. FEATS's unpadded U-Net is translation equivariant and its 24x32 output
-    cells sit at the centre 52x132 of its 240x320 input while each labels a tenth of the whole pad, so
-    without a cue to where it is, a cell cannot tell which part of the pad it is to report (the raw
-    GelSight frame carries that cue in its illumination field). 0 turns the code off (older checkpoints).
+    away with the illumination. Why it may matter: FEATS's unpadded U-Net is translation equivariant, and
+    its 24x32 output cells are computed at the centre 52x132 of its 240x320 input while each labels a
+    tenth of the whole pad, so a cell needs a cue to where it is (the raw GelSight frame carries one in its
+    illumination field). Whether it speeds up training is not yet measured. 0 turns the code off (the
+    shipped weights and older checkpoints).
     """
 
     def __init__(
