@@ -283,14 +283,16 @@ class NatNetServer:
                 continue
             message_id, size = struct.unpack_from("<HH", data)
             text = data[4 : 4 + size].split(b"\0", 1)[0].decode("utf-8", "replace")
+            if message_id == NAT_CONNECT:
+                # answer before streaming to the new client: a frame arriving ahead of the server info
+                # cannot be parsed (the protocol version is not known yet)
+                self._send(self.server_info_packet(), addr)
             with self._lock:
                 if message_id in (NAT_CONNECT, NAT_KEEPALIVE, NAT_REQUEST, NAT_REQUEST_MODELDEF):
                     self._clients[addr] = time.monotonic()
                 if message_id == NAT_DISCONNECT:
                     self._clients.pop(addr, None)
-            if message_id == NAT_CONNECT:
-                self._send(self.server_info_packet(), addr)
-            elif message_id == NAT_REQUEST_MODELDEF:
+            if message_id == NAT_REQUEST_MODELDEF:
                 with self._lock:
                     packet = self.model_def_packet()
                 self._send(packet, addr)
@@ -301,7 +303,7 @@ class NatNetServer:
                 with self._lock:
                     packet = self.frame_packet(time.monotonic() - self._t0)
                 self._send(packet, addr)
-            elif message_id not in (NAT_KEEPALIVE, NAT_DISCONNECT):
+            elif message_id not in (NAT_CONNECT, NAT_KEEPALIVE, NAT_DISCONNECT):
                 self._send(_message(NAT_UNRECOGNIZED_REQUEST, b""), addr)
 
     def _stream(self) -> None:
