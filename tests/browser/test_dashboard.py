@@ -17,6 +17,10 @@ from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, Served
 
 pytestmark = pytest.mark.browser
 
+#: how long an expectation waits for the page (Playwright's default is 5 s): starting an episode builds a
+#: task world and its recorder, which on the 2-core CI machine under the suite's load can take longer
+EXPECT_TIMEOUT_MS = 20_000
+
 
 def shot(page: Page, path: Path) -> None:
     """A screenshot through CDP (Playwright's own waits for web fonts the viser page may never get)."""
@@ -49,6 +53,7 @@ def page(browser: Browser, served: Served) -> Iterator[Page]:
     ctx = browser.new_context(viewport={"width": 1400, "height": 900})
     pg = ctx.new_page()
     pg.set_default_timeout(60_000)
+    expect.set_options(timeout=EXPECT_TIMEOUT_MS)
     try:
         yield pg
     finally:
