@@ -27,6 +27,7 @@ from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
 from farm_core.force.preprocess import (
     BackgroundSwap,
+    CellAlignedHighPass,
     ContactHighPass,
     ImageU8,
     check_crop,
@@ -34,7 +35,12 @@ from farm_core.force.preprocess import (
     to_input_tensor,
 )
 
-InputTransform = BackgroundSwap | ContactHighPass
+InputTransform = BackgroundSwap | ContactHighPass | CellAlignedHighPass
+#: the config keys of the stateless input stages a checkpoint can name
+INPUT_STAGES: dict[str, type[ContactHighPass] | type[CellAlignedHighPass]] = {
+    "contact_highpass": ContactHighPass,
+    "cell_aligned_highpass": CellAlignedHighPass,
+}
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 #: the sim-trained estimator shipped with the repository (``farm force train`` reproduces it)
@@ -104,9 +110,13 @@ def load_input_transform(weights: str | Path) -> InputTransform | None:
     if Path(weights).suffix != ".safetensors" or not cfg_path.is_file():
         return None
     cfg = json.loads(cfg_path.read_text())
-    hp = (cfg.get("input_transform") or {}).get("contact_highpass")
-    if hp is not None:
-        return ContactHighPass(**hp)
+    for key, stage in INPUT_STAGES.items():
+        params = (cfg.get("input_transform") or {}).get(key)
+        if params is not None:
+            try:
+                return stage(**params)
+            except TypeError as err:
+                raise DataError(f"{cfg_path}: input stage '{key}' has unknown parameters ({err})") from err
     spec = (cfg.get("input_transform") or {}).get("background_swap")
     if not spec:
         return None
@@ -125,7 +135,7 @@ def save_checkpoint(
     half: bool = True,
     background_reference: ImageU8 | None = None,
     background_sigma_px: float = 24.0,
-    input_transform: ContactHighPass | None = None,
+    input_transform: ContactHighPass | CellAlignedHighPass | None = None,
 ) -> Path:
     """Write ``path`` (.safetensors, fp16 when ``half``) and its JSON config with the normalisation; with
     ``background_reference`` (240x320x3 RGB) also ``<stem>.background.png`` and a background-swap input
@@ -143,7 +153,8 @@ def save_checkpoint(
         cv2.imwrite(str(p.parent / ref_name), np.ascontiguousarray(check_crop(background_reference)[..., ::-1]))
         config["input_transform"] = {"background_swap": {"reference": ref_name, "sigma_px": background_sigma_px}}
     if input_transform is not None:
-        config["input_transform"] = {"contact_highpass": input_transform.to_dict()}
+        key = next(k for k, stage in INPUT_STAGES.items() if type(input_transform) is stage)
+        config["input_transform"] = {key: input_transform.to_dict()}
     config |= dict(extra or {})
     checkpoint_config_path(p).write_text(json.dumps(config, indent=2) + "\n")
     return p

@@ -111,6 +111,29 @@ class FeatsUNet(nn.Module):
         return functional.interpolate(out, self.out_sz)  # nearest, as in FEATS
 
 
+def head_map_size(input_hw: tuple[int, int] = INPUT_SIZE) -> tuple[int, int]:
+    """Rows and columns of the head's map before the nearest resize to :data:`OUTPUT_SIZE`: every
+    unpadded block takes 4 pixels, every pool halves (floor), every up-convolution doubles; 52x132 for the
+    240x320 input, centred on it."""
+    size = []
+    for n in input_hw:
+        blocks = len(ENCODER_CHANNELS) - 1
+        for i in range(blocks):
+            n -= 4
+            if i < blocks - 1:
+                n //= 2
+        for _ in range(len(DECODER_CHANNELS) - 1):
+            n = 2 * n - 4
+        size.append(n)
+    return size[0], size[1]
+
+
+def sampled_head_indices(n_head: int, n_out: int) -> list[int]:
+    """Which of ``n_head`` head-map rows (or columns) the nearest resize to ``n_out`` reads: output ``i``
+    takes ``floor(i * n_head / n_out)`` (PyTorch's ``nearest``)."""
+    return [int(i * n_head // n_out) for i in range(n_out)]
+
+
 def parameter_count(model: nn.Module) -> int:
     """Number of parameters of ``model``."""
     return sum(p.numel() for p in model.parameters())

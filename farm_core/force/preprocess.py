@@ -17,6 +17,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
+from farm_core.force.network import OUTPUT_SIZE, head_map_size, sampled_head_indices
 
 RAW_RESIZE_WH = (895, 672)
 CROP_FRACTION = 1.0 / 7.0
@@ -154,6 +155,15 @@ class ContactHighPass:
 
     def __call__(self, frame: ImageU8) -> ImageU8:
         """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches)."""
+        gel = self.signal(frame)
+        gel *= self.gain
+        gel += self._offset  # mid-grey (and the position code)
+        np.clip(gel, 0, 255, out=gel)
+        return gel.astype(np.uint8)
+
+    def signal(self, frame: ImageU8) -> npt.NDArray[np.float32]:
+        """240x320x3 uint8 RGB -> 240x320x3 float32 marker-free high-pass (grey levels, signed, before the
+        gain; zero where nothing touches)."""
         # OpenCV kernels and in-place updates: the same numbers as the numpy formulation in the class
         # docstring at a third of its time (it runs on every frame in front of the estimator)
         f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
@@ -170,7 +180,78 @@ class ContactHighPass:
         gel /= weight[..., None]  # dots filled from their surroundings (normalised convolution)
         cv2.copyTo(f, keep_u8, gel)  # off the dots, the frame itself
         gel -= self._blur(gel, self.sigma_px)
-        gel *= self.gain
-        gel += self._offset  # mid-grey (and the position code)
-        np.clip(gel, 0, 255, out=gel)
-        return gel.astype(np.uint8)
+        return gel
+
+
+#: Gaussian sigma of the anti-aliasing before the cell-aligned resampling, per source pixel the
+#: resampling steps over (about the sigma that keeps aliasing of a box down-sampling below the noise)
+ANTIALIAS_SIGMA_PER_STEP = 0.4
+
+
+def _cell_aligned_axis(n_head: int, n_out: int, n_in: int) -> npt.NDArray[np.float32]:
+    """Source coordinate (input pixels) for each of ``n_head`` head-map positions along one axis: the head
+    index the nearest resize reads for output cell ``i`` gets the centre of that cell's input pixels,
+    linear between them and at the mean step beyond the ends."""
+    cell = n_in / n_out
+    picked = np.asarray(sampled_head_indices(n_head, n_out), dtype=np.float64)
+    centres = cell * np.arange(n_out) + (cell - 1) / 2.0
+    a = np.arange(n_head, dtype=np.float64)
+    step = n_in / n_head
+    src = np.interp(a, picked, centres)
+    src = np.where(a < picked[0], centres[0] + (a - picked[0]) * step, src)
+    src = np.where(a > picked[-1], centres[-1] + (a - picked[-1]) * step, src)
+    return src.astype(np.float32)
+
+
+class CellAlignedHighPass:
+    """Input stage of the sim-trained estimator: the contact high-pass of :class:`ContactHighPass`,
+    resampled so that each force cell's pixels lie where the FEATS network computes that cell's output.
+
+    Why: FEATS's unpadded U-Net computes its head on the centre 52x132 of the 240x320 input
+    (:func:`~farm_core.force.network.head_map_size`) and the nearest resize to 24x32 reads cell (i, j)
+    from head pixel (floor(i*52/24), floor(j*132/32)), while the cells cover the whole pad (10x10 input
+    pixels each). A translation-equivariant network can only map evidence to cells at another place with
+    a cue to where it is. Here the pad's high-pass is resampled onto those head pixels (cell centres on
+    the pixels read, linear between them; anti-aliased with :data:`ANTIALIAS_SIGMA_PER_STEP`), so a
+    cell's evidence sits at its own output and the network learns a local, position-independent map. The
+    rest of the input is mid-grey. ``gain`` scales the signed high-pass around mid-grey (128).
+
+    The output is still a 240x320x3 uint8 image, so checkpoints keep the FEATS layout and every backend;
+    FEATS reference checkpoints take raw crops and do not use this stage.
+    """
+
+    def __init__(
+        self,
+        gain: float = 2.0,
+        sigma_px: float = 12.0,
+        dot_ratio: float = 0.85,
+        dot_grow_px: int = 4,
+    ) -> None:
+        self.gain = float(gain)
+        self.highpass = ContactHighPass(sigma_px=sigma_px, dot_ratio=dot_ratio, dot_grow_px=dot_grow_px)
+        h, w = CROP_WH[1], CROP_WH[0]
+        head_h, head_w = head_map_size((h, w))
+        self.top, self.left = (h - head_h) // 2, (w - head_w) // 2
+        rows = _cell_aligned_axis(head_h, OUTPUT_SIZE[0], h)
+        cols = _cell_aligned_axis(head_w, OUTPUT_SIZE[1], w)
+        self._map_y = np.ascontiguousarray(np.repeat(rows[:, None], head_w, axis=1))
+        self._map_x = np.ascontiguousarray(np.repeat(cols[None, :], head_h, axis=0))
+        self._sigma_y = ANTIALIAS_SIGMA_PER_STEP * h / head_h
+        self._sigma_x = ANTIALIAS_SIGMA_PER_STEP * w / head_w
+        self._canvas = np.full((h, w, 3), 128.5, np.float32)  # +0.5 so the truncating cast rounds
+
+    def to_dict(self) -> dict[str, float]:
+        hp = self.highpass
+        return {"gain": self.gain, "sigma_px": hp.sigma_px, "dot_ratio": hp.dot_ratio, "dot_grow_px": hp.dot_grow_px}
+
+    def __call__(self, frame: ImageU8) -> ImageU8:
+        """240x320x3 uint8 RGB -> 240x320x3 uint8: mid-grey, with the pad's gained high-pass resampled onto
+        the head's 52x132 centre."""
+        smooth = cv2.GaussianBlur(self.highpass.signal(frame), (0, 0), sigmaX=self._sigma_x, sigmaY=self._sigma_y)
+        small = cv2.remap(smooth, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out = self._canvas.copy()
+        hh, hw = small.shape[:2]
+        region = out[self.top : self.top + hh, self.left : self.left + hw]
+        region += self.gain * small
+        np.clip(out, 0, 255, out=out)
+        return out.astype(np.uint8)

@@ -155,3 +155,65 @@ def test_contact_highpass_position_code_marks_where_on_the_pad(gelsight_fixtures
     assert abs((coded[-8:, :, 1].mean() - coded[:8, :, 1].mean()) - 80.0) < 8.0
     assert np.array_equal(coded[..., 2], plain[..., 2])
     assert ContactHighPass(position_code=40.0).to_dict()["position_code"] == 40.0
+
+
+def test_head_geometry_matches_the_network() -> None:
+    """The head map's size and the pixels the nearest resize reads, as the cell-aligned stage assumes."""
+    from farm_core.force.network import FeatsUNet, head_map_size, sampled_head_indices
+
+    model = FeatsUNet().eval()
+    with torch.no_grad():
+        feats = model.encoder(torch.rand(1, 3, 240, 320))
+        head = model.head(model.decoder(feats[-1], feats[-2::-1]))
+        out = model(torch.rand(1, 3, 240, 320))
+    assert tuple(head.shape[-2:]) == head_map_size() == (52, 132)
+    marks = torch.arange(52 * 132, dtype=torch.float32).reshape(1, 1, 52, 132)
+    picked = torch.nn.functional.interpolate(marks, out.shape[-2:])[0, 0]
+    rows, cols = sampled_head_indices(52, 24), sampled_head_indices(132, 32)
+    assert torch.equal(picked, marks[0, 0][rows][:, cols])
+
+
+def test_cell_aligned_stage_puts_each_cell_where_its_output_is_read(gelsight_fixtures: Path) -> None:
+    """A small press centred on pad cell (i, j) shows up at the input pixel above head pixel
+    (floor(i*52/24), floor(j*132/32)); no contact leaves the input mid-grey; outside the head's centre
+    region the input is exactly mid-grey."""
+    from farm_core.force.network import sampled_head_indices
+    from farm_core.force.preprocess import CellAlignedHighPass
+    from sim.contact import GelContact
+    from sim.tactile.render import GelSightRenderer, RenderConfig
+
+    stage = CellAlignedHighPass()
+    none = cv2.imread(str(gelsight_fixtures / "nocontact_rgb.png"))[..., ::-1].copy()
+    assert np.percentile(np.abs(stage(none).astype(int) - 128), 99) <= 12
+    renderer = GelSightRenderer(config=RenderConfig(noise_std=0.0))
+    flat = stage(renderer(GelContact(np.zeros((240, 320), np.float32), np.zeros((3, 24, 32))))).astype(int) - 128
+    rows, cols = sampled_head_indices(52, 24), sampled_head_indices(132, 32)
+    ys, xs = np.mgrid[0:240, 0:320]
+    for i, j in ((3, 4), (12, 16), (20, 27)):
+        cy, cx = 10 * i + 4.5, 10 * j + 4.5
+        r2 = (ys - cy) ** 2 + (xs - cx) ** 2
+        depth = np.where(r2 < 8**2, 12 * 0.07e-3 * (1 - r2 / 8**2), 0.0).astype(np.float32)  # a 0.84 mm dome
+        img = stage(renderer(GelContact(depth, np.zeros((3, 24, 32))))).astype(int) - 128
+        assert np.array_equal(img[: stage.top], np.zeros_like(img[: stage.top]))
+        assert np.array_equal(img[:, : stage.left], np.zeros_like(img[:, : stage.left]))
+        change = np.abs(img - flat).sum(axis=2).astype(float)
+        weights = change / change.sum()
+        mean_row, mean_col = (weights * ys).sum() - stage.top, (weights * xs).sum() - stage.left
+        assert abs(mean_row - rows[i]) <= 1.0 and abs(mean_col - cols[j]) <= 1.0, (i, j, mean_row, mean_col)
+
+
+def test_cell_aligned_stage_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
+    from farm_core.force.estimator import load_input_transform, save_checkpoint
+    from farm_core.force.network import FeatsUNet
+    from farm_core.force.preprocess import CellAlignedHighPass
+
+    stage = CellAlignedHighPass(gain=1.5)
+    norm = ForceNormalization((-0.1, -0.1, -0.3), (0.1, 0.1, 0.0))
+    path = save_checkpoint(FeatsUNet(), norm, tmp_path / "w.safetensors", input_transform=stage)
+    back = load_input_transform(path)
+    assert isinstance(back, CellAlignedHighPass) and back.to_dict() == stage.to_dict()
+    cfg = json.loads(path.with_suffix(".json").read_text())
+    cfg["input_transform"]["cell_aligned_highpass"]["sharpness"] = 3
+    path.with_suffix(".json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="unknown parameters"):
+        load_input_transform(path)

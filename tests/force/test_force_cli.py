@@ -77,8 +77,10 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     assert rc == 0
     res = _last_json(capsys.readouterr().out)
     assert res["steps_done"] == 2 and "fz_mae_n" in res["heldout"] and "cell_rmse_n" in res["heldout"]
+    assert res["heldout_nominal"]["appearance"] == "nominal" and res["heldout_nominal"]["samples"] == 2
     cfg = json.loads((tmp_path / "sim_feats.json").read_text())
     assert set(cfg["normalization"]) == {"grid_x", "grid_y", "grid_z"}
+    assert set(cfg["input_transform"]) == {"cell_aligned_highpass"}  # the default stage, as shipped
     ForceEstimator.load(tmp_path / "sim_feats.safetensors", backend="eager")
     # a continuation from those weights keeps the run that made them, so the chain can be reproduced
     more = tmp_path / "continued"
@@ -88,6 +90,15 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     chained = json.loads((more / "sim_feats.json").read_text())["training"]
     assert chained["init"] == str(tmp_path / "sim_feats.safetensors")
     assert chained["init_training"]["steps_done"] == 2 and "fz_mae_n" in chained["init_heldout"]
+    assert json.loads((more / "sim_feats.json").read_text())["input_transform"] == cfg["input_transform"]
+
+
+def test_train_refuses_a_position_code_without_the_highpass_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["force", "train", "--out", str(tmp_path), "--position-code", "40", "--json"])
+    assert rc == 2 and "--input-stage highpass" in capsys.readouterr().err
+    assert not (tmp_path / "sim_feats.safetensors").exists()
 
 
 def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:

@@ -53,7 +53,7 @@ def test_shipped_weights_reproduce_their_recorded_heldout_error(heldout_errors: 
     assert float(heldout_errors.mean()) <= 1.5 * recorded + 0.2, (heldout_errors.mean(), recorded)
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (CPU-budget training) miss the 0.3 N target")
+@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (80 min CPU training) reach ~0.9 N, not 0.3 N")
 def test_shipped_weights_meet_the_target(heldout_errors: np.ndarray) -> None:
     assert float(heldout_errors.mean()) <= TARGET_FZ_MAE_N
 
@@ -65,7 +65,6 @@ def test_real_press_reads_more_force_than_no_contact(estimator: ForceEstimator, 
     assert press.fz_n < none.fz_n - 3.0, (press.total_n, none.total_n)
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights read several N on the real no-contact frame")
 def test_real_no_contact_reads_zero(estimator: ForceEstimator, gelsight_fixtures: Path) -> None:
     none = estimator.estimate(_rgb(gelsight_fixtures / "nocontact_rgb.png"))
     assert abs(none.fz_n) <= 0.2, none.total_n

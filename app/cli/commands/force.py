@@ -23,14 +23,18 @@ import numpy.typing as npt
 from app.cli.output import emit, progress
 from farm_core.errors import ConfigurationError, DataError
 
-DEFAULT_SAMPLES = 6000
-DEFAULT_STEPS = 4000
+DEFAULT_SAMPLES = 12000
+DEFAULT_STEPS = 20000
 DEFAULT_EVAL_SAMPLES = 200
-DEFAULT_TIME_LIMIT_S = 1500.0
+DEFAULT_TIME_LIMIT_S = 4800.0
 TRAIN_SEED = 0
-#: grey levels of the position code the input stage adds (ContactHighPass); 0 reproduces the shipped
-#: weights, which were trained without it
+#: the input stage the estimator is trained with: "cell-aligned" (CellAlignedHighPass, the shipped
+#: weights) or "highpass" (ContactHighPass, the layout of the first sim-trained weights)
+INPUT_STAGES = ("cell-aligned", "highpass")
+DEFAULT_INPUT_STAGE = "cell-aligned"
 DEFAULT_POSITION_CODE = 0.0
+DEFAULT_BATCH_SIZE = 8
+DEFAULT_THREADS = 2
 EVAL_SEED = 12345
 
 
@@ -51,9 +55,9 @@ def register(sub: Any) -> None:
     tr.add_argument("--out", required=True, help="output folder for sim_feats.safetensors and sim_feats.json")
     tr.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="distinct simulated training samples")
     tr.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps")
-    tr.add_argument("--batch-size", type=int, default=4)
+    tr.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
     tr.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
-    tr.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a shared machine)")
+    tr.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch CPU threads")
     tr.add_argument(
         "--time-limit-s",
         type=float,
@@ -66,10 +70,16 @@ def register(sub: Any) -> None:
     )
     tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
     tr.add_argument(
+        "--input-stage",
+        choices=INPUT_STAGES,
+        default=DEFAULT_INPUT_STAGE,
+        help="the stage in front of the network (ignored with --init, which keeps its own)",
+    )
+    tr.add_argument(
         "--position-code",
         type=float,
         default=DEFAULT_POSITION_CODE,
-        help="grey levels of the input stage's position ramps (0: none; ignored with --init, which keeps its own)",
+        help="grey levels of the highpass stage's position ramps (0: none; only with --input-stage highpass)",
     )
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
@@ -110,11 +120,12 @@ def _estimate(args: argparse.Namespace) -> int:
 
 
 # -- train --------------------------------------------------------------------------------------------
-def _draw_fn(seed: int, transform: Any = None) -> Any:
-    """``draw(n)``: n simulated (image, grid) pairs; images passed through ``transform`` when given."""
-    from sim.tactile.dataset import TactileDataGenerator
+def _draw_fn(seed: int, transform: Any = None, nominal: bool = False) -> Any:
+    """``draw(n)``: n simulated (image, grid) pairs; images passed through ``transform`` when given;
+    ``nominal``: every sample with the simulated rig's sensor look (no appearance randomisation)."""
+    from sim.tactile.dataset import DatasetConfig, TactileDataGenerator
 
-    gen = TactileDataGenerator(seed=seed)
+    gen = TactileDataGenerator(DatasetConfig(randomize_appearance=not nominal), seed=seed)
 
     def draw(n: int) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
         samples = [gen.sample() for _ in range(n)]
@@ -122,6 +133,17 @@ def _draw_fn(seed: int, transform: Any = None) -> Any:
         return np.stack(images), np.stack([s.grid_n for s in samples])
 
     return draw
+
+
+def heldout_nominal(estimator: Any, samples: int) -> dict[str, Any]:
+    """Held-out errors (:func:`farm_core.force.training.evaluate`) on ``samples`` pairs rendered with the
+    simulated rig's own sensor look, the appearance its tactile sensor produces (the training and the
+    ``heldout`` set randomise it to stand for other sensors)."""
+    from farm_core.force.training import evaluate
+
+    progress(f"force train: evaluating on {samples} held-out samples with the simulated rig's sensor look")
+    images, grids = _draw_fn(EVAL_SEED, nominal=True)(samples)
+    return evaluate(estimator, images, grids) | {"seed": EVAL_SEED, "appearance": "nominal"}
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -132,19 +154,23 @@ def _train(args: argparse.Namespace) -> int:
 
     if args.samples < args.batch_size or args.steps < 1:
         raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
+    if args.position_code and args.input_stage != "highpass":
+        raise ConfigurationError("--position-code applies to --input-stage highpass only")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     progress(f"force train: pilot draw for the normalisation (pid {os.getpid()})")
-    from farm_core.force.preprocess import ContactHighPass
+    from farm_core.force.preprocess import CellAlignedHighPass, ContactHighPass
 
     # sensor-independent input stage, stored in the checkpoint config
-    swap = ContactHighPass(position_code=args.position_code)
+    swap: ContactHighPass | CellAlignedHighPass = CellAlignedHighPass()
+    if args.input_stage == "highpass":
+        swap = ContactHighPass(position_code=args.position_code)
     init_model = None
     if args.init:
         init = ForceEstimator.load(args.init, backend="eager")
         init_model, norm = init.model.float(), init.normalization
-        if isinstance(init.input_transform, ContactHighPass):
+        if isinstance(init.input_transform, ContactHighPass | CellAlignedHighPass):
             swap = init.input_transform  # the stage the init weights were trained with
         for p in init_model.parameters():
             p.requires_grad_(True)
@@ -195,6 +221,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg_path = path.with_suffix(".json")
     data = json.loads(cfg_path.read_text())
     data["heldout"] = metrics | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
+    data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
     cfg_path.write_text(json.dumps(data, indent=2) + "\n")
     emit(
         {
@@ -204,6 +231,7 @@ def _train(args: argparse.Namespace) -> int:
             "samples_drawn": history["samples_drawn"],
             "train_seconds": round(history["train_seconds"], 1),
             "heldout": metrics,
+            "heldout_nominal": data["heldout_nominal"],
         },
         args.json,
     )
