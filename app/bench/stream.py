@@ -6,7 +6,9 @@ protocol (:func:`decode_frame`) counts the image updates it receives per stream.
 only when it differs from the last one, so a stream's fps is bounded by what the rig produces
 (``produced_fps``, the simulator's camera and tactile rates) and by how often its image changes
 (``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``: received + unchanged).
-The targets are checked on ``fps``, the images actually received. Latency is from the sample's capture (carried
+The targets are checked on ``fps``, the images actually received (``targets``), and also on what the
+client shows (``targets_on_current_images``: ``current_fps``, and the latency of the images that were sent).
+Latency is from the sample's capture (carried
 from the device clock to the host clock) to the arrival at the client of the newest update sent before it.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
 because other programs share the machine, the report also gives the machine's load, the share of a core a
@@ -322,6 +324,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     lat_ok = all(
         s["p95_latency_ms"] is not None and s["p95_latency_ms"] <= TARGET_P95_LATENCY_MS for s in streams.values()
     )
+    # the same targets read on what the client shows: each sample's image sent, or equal to the one shown
+    current_ok = all(s["current_fps"] >= TARGET_FPS for s in streams.values())
+    sent_lat_ok = all(
+        s["p95_latency_ms"] <= TARGET_P95_LATENCY_MS for s in streams.values() if s["p95_latency_ms"] is not None
+    )
     n_cpu = psutil.cpu_count() or 1
     load = (load0 + load1) / 2
     frames_per_s = sum(s["fps"] for s in streams.values())
@@ -349,5 +356,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "sim_behind_realtime_s": demo.behind_s,
         "episodes": demo.episodes,
         "targets": {"fps>=25": fps_ok, "p95_latency_ms<=100": lat_ok},
+        "targets_on_current_images": {"current_fps>=25": current_ok, "p95_latency_ms<=100 where sent": sent_lat_ok},
         "machine": f"{n_cpu} CPU, {round(psutil.virtual_memory().total / 2**30)} GiB",
     }

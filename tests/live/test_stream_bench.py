@@ -30,4 +30,5 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
     for s in res["streams"].values():
         # what the client was kept current with is what it received plus what it already showed
         assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9
+    assert set(res["targets_on_current_images"]) == {"current_fps>=25", "p95_latency_ms<=100 where sent"}
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
