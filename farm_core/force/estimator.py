@@ -109,15 +109,15 @@ def load_input_transform(weights: str | Path) -> InputTransform | None:
     cfg_path = checkpoint_config_path(weights)
     if Path(weights).suffix != ".safetensors" or not cfg_path.is_file():
         return None
-    cfg = json.loads(cfg_path.read_text())
+    named = json.loads(cfg_path.read_text()).get("input_transform") or {}
     for key, stage in INPUT_STAGES.items():
-        params = (cfg.get("input_transform") or {}).get(key)
+        params = named.get(key)
         if params is not None:
             try:
                 return stage(**params)
             except TypeError as err:
                 raise DataError(f"{cfg_path}: input stage '{key}' has unknown parameters ({err})") from err
-    spec = (cfg.get("input_transform") or {}).get("background_swap")
+    spec = named.get("background_swap")
     if not spec:
         return None
     ref_path = cfg_path.parent / str(spec["reference"])

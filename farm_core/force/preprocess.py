@@ -115,8 +115,8 @@ class ContactHighPass:
     away with the illumination. Why it may matter: FEATS's unpadded U-Net is translation equivariant, and
     its 24x32 output cells are computed at the centre 52x132 of its 240x320 input while each labels a
     tenth of the whole pad, so a cell needs a cue to where it is (the raw GelSight frame carries one in its
-    illumination field). Whether it speeds up training is not yet measured. 0 turns the code off (the
-    shipped weights and older checkpoints).
+    illumination field). In pilots the ramps gave no clear gain; :class:`CellAlignedHighPass` removes the
+    need for a cue instead. 0 turns the code off (the first sim-trained weights).
     """
 
     def __init__(
@@ -234,8 +234,8 @@ class CellAlignedHighPass:
         self.top, self.left = (h - head_h) // 2, (w - head_w) // 2
         rows = _cell_aligned_axis(head_h, OUTPUT_SIZE[0], h)
         cols = _cell_aligned_axis(head_w, OUTPUT_SIZE[1], w)
-        self._map_y = np.ascontiguousarray(np.repeat(rows[:, None], head_w, axis=1))
-        self._map_x = np.ascontiguousarray(np.repeat(cols[None, :], head_h, axis=0))
+        self._map_y = np.repeat(rows[:, None], head_w, axis=1)  # remap wants full (contiguous) maps
+        self._map_x = np.repeat(cols[None, :], head_h, axis=0)
         self._sigma_y = ANTIALIAS_SIGMA_PER_STEP * h / head_h
         self._sigma_x = ANTIALIAS_SIGMA_PER_STEP * w / head_w
         self._canvas = np.full((h, w, 3), 128.5, np.float32)  # +0.5 so the truncating cast rounds
