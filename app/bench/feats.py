@@ -1,10 +1,11 @@
 """FEATS force estimation speed: ms per frame (batch 1) per backend, estimator alone and frame -> totals.
 
 For every backend of :class:`farm_core.force.estimator.ForceEstimator` it reports the median time of the
-network alone and of the whole path from a 240x320 uint8 frame to the totals (tensor conversion, network,
-un-normalisation, sums), and how far its grids are from the eager fp32 reference on real and simulated
-frames (``max_rel_dev``: the largest cell deviation over the largest reference cell magnitude, per frame,
-maximised over frames). On CUDA (when present) the same is measured on the GPU.
+network alone and of the whole path from a 240x320 uint8 frame to the totals (input stage, tensor
+conversion, network, un-normalisation, sums), and how far its grids are from the reference computation
+(the whole network in eager fp32; behind the cell-aligned input stage the backends run it windowed) on
+real and simulated frames (``max_rel_dev``: the largest cell deviation over the largest reference cell
+magnitude, per frame, maximised over frames). On CUDA (when present) the same is measured on the GPU.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from farm_core.force.estimator import BACKENDS, DEFAULT_BACKEND, SIM_WEIGHTS, ForceEstimator
-from farm_core.force.preprocess import feats_crop, to_input_tensor
+from farm_core.force.preprocess import feats_crop
 
 TOLERANCE = 0.01  # outputs must stay within 1% of the eager fp32 reference
 FIXTURE_NAMES = ("cuboid_10-2-284.png", "nocontact_rgb.png")
@@ -79,7 +80,7 @@ def _measure(
     dev = est.device
     sync = torch.cuda.synchronize if dev.type == "cuda" else None
     frame = frames[0]
-    x = to_input_tensor(frame, channels_last=est.channels_last).to(dev)
+    x = est.prepare([frame])  # what the network sees: the input stage's output
     t_start = time.perf_counter()
     est.network(x)  # builds the backend (trace/compile)
     setup_s = time.perf_counter() - t_start
@@ -93,6 +94,7 @@ def _measure(
         "ms_per_frame_frame_to_totals": round(path_ms, 3),
         "ms_per_frame_raw_frame_to_totals": round(raw_ms, 3),
         "setup_s": round(setup_s, 2),
+        "windowed": est.net is not est.model,
     }
     if ref is not None:
         rel = [float(np.abs(g - r).max() / max(np.abs(r).max(), 1e-6)) for g, r in zip(grids, ref, strict=True)]
@@ -107,12 +109,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     frames = _frames(args.fixtures)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-    ref_est = ForceEstimator.load(args.weights, backend="eager")
+    # the reference computation: the whole FEATS network, eager fp32
+    ref_est = ForceEstimator.load(args.weights, backend="eager", windowed=False)
     ref = [ref_est.estimate(f).grid_n for f in frames]
     cpu: dict[str, Any] = {}
     for b in backends:
         est = ForceEstimator.load(args.weights, backend=b, threads=args.threads)
         cpu[b], _ = _measure(est, frames, ref, args)
+    if any(r.get("windowed") for r in cpu.values()) and DEFAULT_BACKEND in backends:
+        # the same backend on the whole network, measured in this run: what the windowing saves here
+        est = ForceEstimator.load(args.weights, backend=DEFAULT_BACKEND, threads=args.threads, windowed=False)
+        whole, _ = _measure(est, frames, ref, args)
+    else:
+        whole = None
     ok = {b: r for b, r in cpu.items() if r.get("within_1pct")}
     best = min(ok, key=lambda b: ok[b]["ms_per_frame_network"]) if ok else None
     result: dict[str, Any] = {
@@ -125,6 +134,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "ms_per_frame": cpu[best]["ms_per_frame_network"] if best else None,
         "ms_per_frame_frame_to_totals": cpu[best]["ms_per_frame_frame_to_totals"] if best else None,
         "target_ms": 10.0,
+        "default_backend_whole_network": whole,
     }
     if torch.cuda.is_available():
         cuda: dict[str, Any] = {}

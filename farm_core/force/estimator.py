@@ -26,6 +26,7 @@ from farm_core.errors import DataError
 from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
 from farm_core.force.preprocess import (
+    CELL_ALIGNED_BACKGROUND_U8,
     BackgroundSwap,
     CellAlignedHighPass,
     ContactHighPass,
@@ -34,6 +35,7 @@ from farm_core.force.preprocess import (
     feats_crop,
     to_input_tensor,
 )
+from farm_core.force.windowed import WindowedFeatsUNet
 
 InputTransform = BackgroundSwap | ContactHighPass | CellAlignedHighPass
 #: the config keys of the stateless input stages a checkpoint can name
@@ -194,6 +196,10 @@ class ForceEstimator:
     network runs (:data:`BACKENDS`); every backend stays within 1% of the eager fp32 computation (measured
     by ``farm bench feats``). ``threads`` sets the CPU threads of the OpenVINO backend (None:
     :func:`default_threads`); the torch backends use torch's process-wide count.
+
+    Behind the cell-aligned input stage, whose output is one grey outside the head's centre, the network
+    runs as :class:`~farm_core.force.windowed.WindowedFeatsUNet` (the same outputs for 47% of the
+    multiply-adds) unless ``windowed=False``; :attr:`model` is always the FEATS module itself.
     """
 
     def __init__(
@@ -204,6 +210,7 @@ class ForceEstimator:
         backend: str = DEFAULT_BACKEND,
         input_transform: InputTransform | None = None,
         threads: int | None = None,
+        windowed: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise DataError(f"unknown FEATS backend '{backend}' (choose one of {', '.join(BACKENDS)})")
@@ -217,6 +224,11 @@ class ForceEstimator:
             p.requires_grad_(False)
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        #: what the backends run: the model, or the model computed on the window its input can differ in
+        self.net: torch.nn.Module = self.model
+        if windowed and isinstance(input_transform, CellAlignedHighPass):
+            region = input_transform.content_region
+            self.net = WindowedFeatsUNet(self.model, region, CELL_ALIGNED_BACKGROUND_U8 / 255.0).to(self.device).eval()
         self.normalization = normalization
         self.input_transform = input_transform
         self.threads = threads
@@ -242,25 +254,26 @@ class ForceEstimator:
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.backend in ("eager", "channels_last"):
-            self._runner = self.model
+            self._runner = self.net
         elif self.backend == "bf16":
-            self._runner = self.model.to(torch.bfloat16)
+            self._runner = self.net.to(torch.bfloat16)
             self._input_dtype = torch.bfloat16
         elif self.backend == "openvino":
             from farm_core.force.openvino_runner import OpenVinoRunner
 
-            self._runner = OpenVinoRunner(self.model, threads=self.threads or default_threads())
+            self._runner = OpenVinoRunner(self.net, threads=self.threads or default_threads())
         elif self.backend == "jit":
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # jit.trace is deprecated in favour of torch.compile/export
-                traced = torch.jit.trace(self.model, x, check_trace=False)
+                traced = torch.jit.trace(self.net, x, check_trace=False)
                 frozen = torch.jit.freeze(traced)
                 self._runner = torch.jit.optimize_for_inference(frozen) if self.device.type == "cpu" else frozen
         else:  # compile
-            self._runner = torch.compile(self.model, dynamic=False)
+            self._runner = torch.compile(self.net, dynamic=False)
 
     def network(self, x: torch.Tensor) -> torch.Tensor:
-        """Raw (normalised) network output N x 3 x 24 x 32 float32 for input N x 3 x 240 x 320."""
+        """Raw (normalised) network output N x 3 x 24 x 32 float32 for input N x 3 x 240 x 320: the input
+        stage's output (when there is one) as :func:`to_input_tensor` makes it."""
         with torch.inference_mode():
             if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
@@ -275,6 +288,7 @@ class ForceEstimator:
         device: str | torch.device = "cpu",
         backend: str = DEFAULT_BACKEND,
         threads: int | None = None,
+        windowed: bool = True,
     ) -> ForceEstimator:
         """Load weights (.safetensors with its JSON config, or a FEATS .pt/.pth) and a normalisation file
         (required for .pt/.pth; for .safetensors the config next to it is used unless ``norm`` is given)."""
@@ -292,7 +306,15 @@ class ForceEstimator:
         model = FeatsUNet()
         model.load_state_dict(state, strict=True)
         transform = load_input_transform(weights)
-        return cls(model, normalization, device=device, backend=backend, input_transform=transform, threads=threads)
+        return cls(
+            model,
+            normalization,
+            device=device,
+            backend=backend,
+            input_transform=transform,
+            threads=threads,
+            windowed=windowed,
+        )
 
     def _crops(self, frames: Sequence[ImageU8], raw: bool) -> list[ImageU8]:
         crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
@@ -300,7 +322,9 @@ class ForceEstimator:
             crops = [self.input_transform(c) for c in crops]
         return crops
 
-    def _prepare(self, frames: Sequence[ImageU8], raw: bool) -> torch.Tensor:
+    def prepare(self, frames: Sequence[ImageU8], raw: bool = False) -> torch.Tensor:
+        """The network input (N x 3 x 240 x 320 float32 on the estimator's device) for ``frames``: crops
+        (``raw``: FEATS preprocessing first) through the input stage, / 255."""
         return to_input_tensor(self._crops(frames, raw), channels_last=self.channels_last).to(self.device)
 
     def grids(self, x: torch.Tensor) -> torch.Tensor:
@@ -315,7 +339,7 @@ class ForceEstimator:
             out = self._get_runner().infer_u8(np.stack(self._crops(frames, raw)))
             g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
         else:
-            g = self.grids(self._prepare(frames, raw)).cpu().numpy().astype(np.float32)
+            g = self.grids(self.prepare(frames, raw)).cpu().numpy().astype(np.float32)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

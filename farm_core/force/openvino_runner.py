@@ -18,14 +18,15 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
-from farm_core.force.network import INPUT_SIZE, OUTPUT_SIZE, FeatsUNet
+from farm_core.force.network import INPUT_SIZE, OUTPUT_SIZE
 
 #: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
 _COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
 
 
 class OpenVinoRunner:
-    """Callable like the model: N x 3 x 240 x 320 float32 tensor -> N x 3 x 24 x 32 float32 tensor; and
+    """``model`` is the FEATS network (or its :class:`~farm_core.force.windowed.WindowedFeatsUNet`).
+    Callable like the model: N x 3 x 240 x 320 float32 tensor -> N x 3 x 24 x 32 float32 tensor; and
     :meth:`infer_u8` on the N x 240 x 320 x 3 uint8 RGB crops themselves, with the FEATS input scaling
     (/255, NHWC -> NCHW) done inside the compiled graph so no torch op runs (and spins its thread pool)
     next to OpenVINO's.
@@ -38,7 +39,7 @@ class OpenVinoRunner:
     ``threads`` caps OpenVINO's CPU threads (like ``torch.set_num_threads``).
     """
 
-    def __init__(self, model: FeatsUNet, threads: int) -> None:
+    def __init__(self, model: torch.nn.Module, threads: int) -> None:
         # model conversion would otherwise start HTTPS requests to OpenVINO's usage telemetry: a lab tool
         # does not phone home (set OPENVINO_TELEMETRY_OPTOUT=0 to allow it)
         os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")

@@ -18,6 +18,7 @@ import torch
 
 from farm_core.errors import DataError
 from farm_core.force.network import OUTPUT_SIZE, head_map_size, sampled_head_indices
+from farm_core.force.windowed import Region
 
 RAW_RESIZE_WH = (895, 672)
 CROP_FRACTION = 1.0 / 7.0
@@ -186,6 +187,8 @@ class ContactHighPass:
 #: Gaussian sigma of the anti-aliasing before the cell-aligned resampling, per source pixel the
 #: resampling steps over (about the sigma that keeps aliasing of a box down-sampling below the noise)
 ANTIALIAS_SIGMA_PER_STEP = 0.4
+#: the grey level of the cell-aligned input everywhere outside the pad's resampled image
+CELL_ALIGNED_BACKGROUND_U8 = 128
 
 
 def _cell_aligned_axis(n_head: int, n_out: int, n_in: int) -> npt.NDArray[np.float32]:
@@ -238,7 +241,15 @@ class CellAlignedHighPass:
         self._map_x = np.repeat(cols[None, :], head_h, axis=0)
         self._sigma_y = ANTIALIAS_SIGMA_PER_STEP * h / head_h
         self._sigma_x = ANTIALIAS_SIGMA_PER_STEP * w / head_w
-        self._canvas = np.full((h, w, 3), 128.5, np.float32)  # +0.5 so the truncating cast rounds
+        # +0.5 so the truncating cast rounds
+        self._canvas = np.full((h, w, 3), CELL_ALIGNED_BACKGROUND_U8 + 0.5, np.float32)
+
+    @property
+    def content_region(self) -> Region:
+        """The input pixels this stage writes the pad's image into (the head's 52x132 centre); every other
+        pixel of its output is :data:`CELL_ALIGNED_BACKGROUND_U8` in all three channels."""
+        hh, hw = self._map_y.shape
+        return Region(self.top, self.top + hh, self.left, self.left + hw)
 
     def to_dict(self) -> dict[str, float]:
         hp = self.highpass

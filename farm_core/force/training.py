@@ -23,6 +23,7 @@ from torch import nn
 from farm_core.force.estimator import ForceEstimator
 from farm_core.force.network import FeatsUNet
 from farm_core.force.normalization import ForceNormalization
+from farm_core.force.windowed import Region, WindowedFeatsUNet
 
 DrawFn = Callable[[int], tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]]
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -102,8 +103,14 @@ def train_feats(
     config: TrainConfig | None = None,
     progress: ProgressFn | None = None,
     model: FeatsUNet | None = None,
+    window: tuple[Region, float] | None = None,
 ) -> tuple[FeatsUNet, dict[str, Any]]:
-    """Train a FEATS network; returns it and a history dict (losses, steps done, seconds)."""
+    """Train a FEATS network; returns it and a history dict (losses, steps done, seconds).
+
+    ``window`` (content region, background in network units): the drawn images equal the background
+    outside the region (the cell-aligned input stage), so each step runs the
+    :class:`~farm_core.force.windowed.WindowedFeatsUNet` of the model: the same outputs and gradients for
+    about a third of the time."""
     cfg = config or TrainConfig()
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
@@ -112,6 +119,7 @@ def train_feats(
         model = FeatsUNet()
         init_weights(model, norm)
     model = model.train().to(memory_format=torch.channels_last)
+    net: nn.Module = WindowedFeatsUNet(model, *window) if window is not None else model
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
     def progress_fraction(step: int) -> float:
@@ -156,7 +164,7 @@ def train_feats(
         target = torch.from_numpy(bg)
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
-        out = model(x)
+        out = net(x)
         loss_grid = torch.mean((out - norm.normalize(target)) ** 2)
         pred_tot = norm.unnormalize(out).sum(dim=(2, 3))
         loss_tot = torch.mean(((pred_tot - target.sum(dim=(2, 3))) / cfg.total_scale_n) ** 2)
@@ -185,6 +193,7 @@ def train_feats(
         "final_loss": float(np.mean(losses[-20:])) if losses else float("nan"),
         "train_seconds": time.monotonic() - t0,
         "config": asdict(cfg),
+        "windowed": window is not None,
     }
     return model.eval(), history
 

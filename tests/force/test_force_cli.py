@@ -111,6 +111,9 @@ def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:
         fixtures=str(gelsight_fixtures),
     )
     res = feats_bench.run(ns)
-    assert res["cpu"]["eager"]["max_rel_dev"] == 0.0
+    # eager runs the windowed network; the reference is the whole network: the same up to float rounding
+    assert res["cpu"]["eager"]["windowed"] is True and res["cpu"]["eager"]["max_rel_dev"] <= 1e-5
     assert res["cpu"]["jit"]["within_1pct"] is True and res["cpu"]["openvino"]["within_1pct"] is True
     assert res["ms_per_frame"] > 0 and res["fastest_within_1pct"] in ("eager", "jit", "openvino")
+    whole = res["default_backend_whole_network"]
+    assert whole["windowed"] is False and whole["within_1pct"] is True and whole["ms_per_frame_network"] > 0

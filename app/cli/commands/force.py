@@ -195,7 +195,12 @@ def _train(args: argparse.Namespace) -> int:
             f"lr {p['lr']:.2e} {p['elapsed_s']:.0f} s"
         )
 
-    model, history = train_feats(_draw_fn(args.seed, swap), norm, cfg, progress=report, model=init_model)
+    window = None
+    if isinstance(swap, CellAlignedHighPass):  # its images are one grey outside the head's centre
+        from farm_core.force.preprocess import CELL_ALIGNED_BACKGROUND_U8
+
+        window = (swap.content_region, CELL_ALIGNED_BACKGROUND_U8 / 255.0)
+    model, history = train_feats(_draw_fn(args.seed, swap), norm, cfg, progress=report, model=init_model, window=window)
     history["init"] = str(args.init) if args.init else None
     if args.init:
         # the run that made the init weights, so the JSON keeps the whole chain that reproduces them
