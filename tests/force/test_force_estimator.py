@@ -53,7 +53,7 @@ def test_shipped_weights_reproduce_their_recorded_heldout_error(heldout_errors: 
     assert float(heldout_errors.mean()) <= 1.5 * recorded + 0.2, (heldout_errors.mean(), recorded)
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (80 min CPU training) reach ~0.9 N, not 0.3 N")
+@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (80 + 90 min CPU) reach ~0.7 N, not 0.3 N")
 def test_shipped_weights_meet_the_target(heldout_errors: np.ndarray) -> None:
     assert float(heldout_errors.mean()) <= TARGET_FZ_MAE_N
 
