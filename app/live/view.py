@@ -118,6 +118,10 @@ class LiveViewConfig:
     wrist_display_width_px: int = 424
     wrist_jpeg_quality: int = 80
     tactile_jpeg_quality: int = 85
+    #: every new sample updates its image stream, also when the image equals the one shown (as a video
+    #: stream does), so the browser's picture is known to be current and a stalled stream shows as one;
+    #: False sends only changed images (saves their encoding and bandwidth while nothing changes)
+    resend_unchanged: bool = True
     force_ranges: ForceDisplayRanges = field(default_factory=ForceDisplayRanges)
     #: FEATS weights for the force estimate (None: the shipped sim-trained ones, see default_feats_weights)
     feats_weights: Path | None = None
@@ -507,12 +511,17 @@ class LiveView:
     def _push(
         self, handle: viser.GuiImageHandle, stream: str, img: npt.NDArray[Any], capture_ns: int, now_ns: int
     ) -> bool:
-        """Send ``img`` on ``stream`` unless it equals the last one sent (nothing to encode or send then)."""
+        """Send ``img`` on ``stream``; with ``resend_unchanged`` off, not when it equals the last one sent."""
         last = self._last_pushed.get(stream)
         if last is not None and last.shape == img.shape and np.array_equal(last, img):
-            self._mark_unchanged(stream)
-            return False
-        handle.image = img
+            if not self.config.resend_unchanged:
+                self._mark_unchanged(stream)
+                return False
+            # viser drops the assignment of an equal image (its encoding is the same bytes): queue the
+            # encoded image again
+            handle._queue_update("_data", handle._data)
+        else:
+            handle.image = img
         self._last_pushed[stream] = img
         st = self.stats[stream]
         host_now = time.monotonic_ns()
@@ -647,7 +656,7 @@ class LiveView:
         self._last_fz = fz
         last = self._last_grid
         if self.server.get_clients():
-            if last is None or not np.array_equal(last, grid):
+            if self.config.resend_unchanged or last is None or not np.array_equal(last, grid):
                 self._last_grid = grid
                 sx, sy, nz = colorize_grid(grid, self.config.force_ranges)
                 now_ns = rig.clock.now_ns()

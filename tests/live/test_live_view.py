@@ -37,9 +37,14 @@ def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def _config(tmp_path: Path) -> LiveViewConfig:
+def _config(tmp_path: Path, resend_unchanged: bool = True) -> LiveViewConfig:
     # FEATS weights that do not exist: the view must fall back to the ground truth and say so
-    return LiveViewConfig(port=0, feats_weights=tmp_path / "not-trained.safetensors", idle_poll_s=0.1)
+    return LiveViewConfig(
+        port=0,
+        feats_weights=tmp_path / "not-trained.safetensors",
+        idle_poll_s=0.1,
+        resend_unchanged=resend_unchanged,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +57,9 @@ def rig() -> Iterator[Rig]:
         r.disconnect()
 
 
-def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path) -> None:
-    view = LiveView(RigOnlyRuntime(rig), _config(tmp_path))
+@pytest.mark.parametrize("resend_unchanged", [True, False])
+def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, resend_unchanged: bool) -> None:
+    view = LiveView(RigOnlyRuntime(rig), _config(tmp_path, resend_unchanged))
     try:
         arrivals, on_message = image_arrivals(view)
         client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
@@ -71,13 +77,21 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path) -
                 return all(arrivals[k] for k in IMAGE_STREAMS) and len(arrivals["wrist"]) >= 3
 
             _wait(moving_and_all_arrived, 60, "updates of every image stream")
+            if resend_unchanged:  # every tactile sample updates the force images, though they stay the same
+                _wait(lambda: all(len(arrivals[k]) >= 5 for k in ("shear_x", "normal_z")), 30, "force updates")
             assert rig.arm is not None
             rig.arm.send_target(T0)
         finally:
             client.close()
         assert all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS)
-        # nothing touches the pad: every force grid after the first is zero again, recorded as unchanged
-        assert all(view.stats[k].unchanged for k in ("shear_x", "shear_y", "normal_z"))
+        # nothing touches the pad: every force grid after the first is zero again; sent again, or recorded
+        # as unchanged when only changes are sent
+        force_streams = ("shear_x", "shear_y", "normal_z")
+        if resend_unchanged:
+            assert not any(view.stats[k].unchanged for k in force_streams)
+            assert all(view.stats[k].sent >= 5 for k in force_streams)
+        else:
+            assert all(view.stats[k].unchanged for k in force_streams)
         assert view.force_source.kind == "ground truth"
         assert "no FEATS weights" in view.force_source.detail
         # without a browser the view sends nothing

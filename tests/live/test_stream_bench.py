@@ -20,15 +20,18 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         camera_height=120,
         no_feats=True,
         feats_threads=1,
+        changes_only=False,
     )
     res = stream_bench.run(args)
+    assert res["resend_unchanged"] is True
     assert set(res["streams"]) == set(IMAGE_STREAMS)
     assert res["feats_threads"] == 1 and res["force_source"].startswith("simulator ground truth")
     for name in ("wrist", "tactile"):
         s = res["streams"][name]
         assert s["received"] > 0 and s["p95_latency_ms"] is not None and s["p95_latency_ms"] > 0
     for s in res["streams"].values():
-        # what the client was kept current with is what it received plus what it already showed
-        assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9
+        # what the client was kept current with is what it received plus what it already showed; every
+        # sample is sent, so nothing counts as unchanged
+        assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
     assert set(res["targets_on_current_images"]) == {"current_fps>=25", "p95_latency_ms<=100 where sent"}
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
