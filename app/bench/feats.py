@@ -1,7 +1,8 @@
 """FEATS force estimation speed: ms per frame (batch 1) per backend, estimator alone and frame -> totals.
 
 For every backend of :class:`farm_core.force.estimator.ForceEstimator` it reports the median time of the
-network alone and of the whole path from a 240x320 uint8 frame to the totals (input stage, tensor
+network alone (from the input stage's uint8 output to the normalised grids, as the estimator runs it) and
+of the whole path from a 240x320 uint8 frame to the totals (input stage, tensor
 conversion, network, un-normalisation, sums), and how far its grids are from the reference computation
 (the whole network in eager fp32; behind the cell-aligned input stage the backends run it windowed) on
 real and simulated frames (``max_rel_dev``: the largest cell deviation over the largest reference cell
@@ -80,11 +81,12 @@ def _measure(
     dev = est.device
     sync = torch.cuda.synchronize if dev.type == "cuda" else None
     frame = frames[0]
-    x = est.prepare([frame])  # what the network sees: the input stage's output
+    staged = est.staged([frame])  # what the network is fed: the input stage's output
     t_start = time.perf_counter()
-    est.network(x)  # builds the backend (trace/compile)
+    est.network_u8(staged)  # builds the backend (trace/compile)
     setup_s = time.perf_counter() - t_start
-    net_ms = _time_ms(lambda: est.network(x), args.iters, args.warmup, sync)
+    # as estimate_batch runs it: uint8 in (OpenVINO scales it inside its graph), normalised grids out
+    net_ms = _time_ms(lambda: est.network_u8(staged), args.iters, args.warmup, sync)
     path_ms = _time_ms(lambda: est.estimate(frame), args.iters, args.warmup, sync)
     raw = np.asarray(cv2.resize(frame, (640, 480)), dtype=np.uint8)
     raw_ms = _time_ms(lambda: est.estimate(feats_crop(raw)), max(5, args.iters // 3), 2, sync)

@@ -2,11 +2,11 @@
 
 A task's scripted expert demonstrates in simulation, paced to real time (:class:`ExpertDemo`: the scene a
 person watches while recording, so every stream changes); one websocket client speaking viser's wire
-protocol (:func:`decode_frame`) counts the image updates it receives per stream. The view sends every
-sample's image (``LiveViewConfig.resend_unchanged``), so a stream's fps is bounded by what the rig
-produces (``produced_fps``, the simulator's camera and tactile rates); with ``--changes-only`` it sends an
-image only when it differs from the last one (``unchanged_fps``: samples whose image equalled the one
-shown; ``current_fps``: received + unchanged).
+protocol (:func:`decode_frame`) counts the image updates it receives per stream. The view sends an image
+only when it differs from the last one, so a stream's fps is bounded by what the rig produces
+(``produced_fps``, the simulator's camera and tactile rates) and by how often its image changes
+(``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``: received + unchanged);
+with ``--resend-unchanged`` (``LiveViewConfig.resend_unchanged``) it sends every sample's image.
 The targets are checked on ``fps``, the images actually received (``targets``), and also on what the
 client shows (``targets_on_current_images``: ``current_fps``, and the latency of the images that were sent).
 Latency is from the sample's capture (carried
@@ -63,9 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="CPU threads of the view's FEATS estimator (default: the estimator's, the cores minus one)",
     )
     parser.add_argument(
-        "--changes-only",
+        "--resend-unchanged",
         action="store_true",
-        help="the view sends an image only when it differs from the last one sent (LiveViewConfig.resend_unchanged)",
+        help="the view sends every sample's image, also one equal to the last sent (LiveViewConfig.resend_unchanged)",
     )
 
 
@@ -274,7 +274,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             port=args.port or 0,
             use_feats=not args.no_feats,
             feats_threads=args.feats_threads,
-            resend_unchanged=not args.changes_only,
+            resend_unchanged=args.resend_unchanged,
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
         try:

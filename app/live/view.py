@@ -119,9 +119,10 @@ class LiveViewConfig:
     wrist_jpeg_quality: int = 80
     tactile_jpeg_quality: int = 85
     #: every new sample updates its image stream, also when the image equals the one shown (as a video
-    #: stream does), so the browser's picture is known to be current and a stalled stream shows as one;
-    #: False sends only changed images (saves their encoding and bandwidth while nothing changes)
-    resend_unchanged: bool = True
+    #: stream does), so a stalled stream and a constant picture can be told apart; off by default: a
+    #: browser on a small machine then decodes only what changed (with it on, the suite's browser tests
+    #: on 2 cores, software WebGL and an embedded view, ran out of time)
+    resend_unchanged: bool = False
     force_ranges: ForceDisplayRanges = field(default_factory=ForceDisplayRanges)
     #: FEATS weights for the force estimate (None: the shipped sim-trained ones, see default_feats_weights)
     feats_weights: Path | None = None

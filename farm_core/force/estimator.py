@@ -316,6 +316,19 @@ class ForceEstimator:
             windowed=windowed,
         )
 
+    def staged(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ImageU8]:
+        """What the network is fed, as 240x320x3 uint8 RGB: the crops (``raw``: FEATS preprocessing first)
+        through the input stage when there is one."""
+        return self._crops(frames, raw)
+
+    def network_u8(self, staged: Sequence[ImageU8]) -> npt.NDArray[np.float32]:
+        """Normalised network output N x 3 x 24 x 32 for :meth:`staged` images, the way
+        :meth:`estimate_batch` computes it (OpenVINO: the uint8 images go into the compiled graph)."""
+        if self.backend == "openvino":
+            return np.asarray(self._get_runner().infer_u8(np.stack(staged)), dtype=np.float32)
+        x = to_input_tensor(list(staged), channels_last=self.channels_last).to(self.device)
+        return self.network(x).cpu().numpy().astype(np.float32, copy=False)
+
     def _crops(self, frames: Sequence[ImageU8], raw: bool) -> list[ImageU8]:
         crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
         if self.input_transform is not None:
@@ -335,11 +348,8 @@ class ForceEstimator:
         """Estimates for a batch of frames (one forward pass)."""
         if len(frames) == 0:
             return []
-        if self.backend == "openvino":  # the uint8 crops go into the compiled graph as they are
-            out = self._get_runner().infer_u8(np.stack(self._crops(frames, raw)))
-            g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
-        else:
-            g = self.grids(self.prepare(frames, raw)).cpu().numpy().astype(np.float32)
+        out = self.network_u8(self._crops(frames, raw))
+        g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

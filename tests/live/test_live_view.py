@@ -37,7 +37,7 @@ def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def _config(tmp_path: Path, resend_unchanged: bool = True) -> LiveViewConfig:
+def _config(tmp_path: Path, resend_unchanged: bool = False) -> LiveViewConfig:
     # FEATS weights that do not exist: the view must fall back to the ground truth and say so
     return LiveViewConfig(
         port=0,

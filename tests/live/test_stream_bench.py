@@ -20,7 +20,7 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         camera_height=120,
         no_feats=True,
         feats_threads=1,
-        changes_only=False,
+        resend_unchanged=True,
     )
     res = stream_bench.run(args)
     assert res["resend_unchanged"] is True
