@@ -319,7 +319,10 @@ class ForceEstimator:
     def staged(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ImageU8]:
         """What the network is fed, as 240x320x3 uint8 RGB: the crops (``raw``: FEATS preprocessing first)
         through the input stage when there is one."""
-        return self._crops(frames, raw)
+        crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
+        if self.input_transform is not None:
+            crops = [self.input_transform(c) for c in crops]
+        return crops
 
     def network_u8(self, staged: Sequence[ImageU8]) -> npt.NDArray[np.float32]:
         """Normalised network output N x 3 x 24 x 32 for :meth:`staged` images, the way
@@ -329,26 +332,11 @@ class ForceEstimator:
         x = to_input_tensor(list(staged), channels_last=self.channels_last).to(self.device)
         return self.network(x).cpu().numpy().astype(np.float32, copy=False)
 
-    def _crops(self, frames: Sequence[ImageU8], raw: bool) -> list[ImageU8]:
-        crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
-        if self.input_transform is not None:
-            crops = [self.input_transform(c) for c in crops]
-        return crops
-
-    def prepare(self, frames: Sequence[ImageU8], raw: bool = False) -> torch.Tensor:
-        """The network input (N x 3 x 240 x 320 float32 on the estimator's device) for ``frames``: crops
-        (``raw``: FEATS preprocessing first) through the input stage, / 255."""
-        return to_input_tensor(self._crops(frames, raw), channels_last=self.channels_last).to(self.device)
-
-    def grids(self, x: torch.Tensor) -> torch.Tensor:
-        """Network input N x 3 x 240 x 320 -> force grids N x 3 x 24 x 32 (N per cell)."""
-        return self.normalization.unnormalize(self.network(x))
-
     def estimate_batch(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ForceEstimate]:
         """Estimates for a batch of frames (one forward pass)."""
         if len(frames) == 0:
             return []
-        out = self.network_u8(self._crops(frames, raw))
+        out = self.network_u8(self.staged(frames, raw))
         g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
