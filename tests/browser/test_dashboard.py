@@ -122,7 +122,14 @@ def test_by_hand_keys_discard_redo_and_stop(page: Page, served: Served, shots: P
     _expect_ok(page, "starting a person's episode", "record-error")
     first = int(re.search(r"recording episode #(\d+)", page.get_by_test_id("record-status").inner_text()).group(1))  # type: ignore[union-attr]
     expect(page.get_by_test_id("record-viser-frame")).to_be_visible()
-    page.locator("h2").first.click()  # focus on the dashboard, not on the embedded view
+    # the embedded view may take the focus while it loads: let it load, then give the focus back to the
+    # dashboard the way an operator does, and see the page say that its keys are active
+    viser = page.frame_locator("[data-testid=record-viser-frame]")
+    expect(viser.locator("canvas").first).to_be_attached(timeout=120_000)
+    page.get_by_test_id("record-viser-frame").click()  # into the view: the page's keys are off, and it says so
+    expect(page.get_by_test_id("record-keys")).to_contain_text("keys go to the live view")
+    page.get_by_test_id("record-keys").click()
+    expect(page.get_by_test_id("record-keys")).to_contain_text("active")
     # the keys act once the start request has finished, as the buttons show (a key pressed while a request
     # is in flight is ignored, so one press never runs two commands)
     expect(page.get_by_test_id("episode-discard")).to_be_enabled()

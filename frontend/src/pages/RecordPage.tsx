@@ -11,6 +11,12 @@ function isStream(v: unknown): v is LiveStream {
 
 const TYPING = new Set(["INPUT", "SELECT", "TEXTAREA"]);
 
+// whether key presses reach this page's handler: document.hasFocus() is also true while a nested frame
+// (the embedded live view) has the focus, and then the keys go to that frame
+function pageHasKeys(): boolean {
+  return document.hasFocus() && document.activeElement?.tagName !== "IFRAME";
+}
+
 // Recording: choose or create a session, then start/save/discard/stop episodes (keys: -> save,
 // <- discard and redo, Esc stop), with live stream rates, dropped frames and the current force.
 export function RecordPage({
@@ -30,6 +36,9 @@ export function RecordPage({
   const [operator, setOperator] = useState("expert");
   const [last, setLast] = useState<Episode | null>(null);
   const act = useAction();
+  // the keys reach this page only while it has the focus: a click into the embedded live view (a
+  // cross-origin frame) takes it, and the operator must see that before pressing a key that does nothing
+  const [keysHere, setKeysHere] = useState<boolean>(pageHasKeys);
   const episodeId = status?.episode_id ?? null;
   const recording = status?.state === "recording";
 
@@ -66,6 +75,18 @@ export function RecordPage({
     window.addEventListener("keydown", onKey);
     return () => window.removeEventListener("keydown", onKey);
   });
+
+  useEffect(() => {
+    const sync = () => setKeysHere(pageHasKeys());
+    const timer = window.setInterval(sync, 500); // a frame taking the focus fires no event on this page
+    window.addEventListener("focus", sync);
+    window.addEventListener("blur", sync);
+    return () => {
+      window.clearInterval(timer);
+      window.removeEventListener("focus", sync);
+      window.removeEventListener("blur", sync);
+    };
+  }, []);
 
   const live: Record<string, unknown> = status?.live_stats ?? {};
   const nested = live.streams;
@@ -135,6 +156,17 @@ export function RecordPage({
         </button>
         <button data-testid="episode-stop" disabled={!recording || act.busy} onClick={() => finish("stop")}>
           Stop (Esc)
+        </button>
+        <button
+          data-testid="record-keys"
+          className={keysHere ? "keys" : "keys keys-elsewhere"}
+          title="the keys act on this page only while it has the focus"
+          onClick={(e) => {
+            e.currentTarget.focus();
+            setKeysHere(pageHasKeys());
+          }}
+        >
+          {keysHere ? "keys → ← Esc: active" : "keys go to the live view: click here to use → ← Esc"}
         </button>
       </div>
       {act.error && <p className="error" data-testid="record-error">{act.error}</p>}
