@@ -619,10 +619,12 @@ class SimWorld:
             in_tree[b] = a == body
         return np.asarray(in_tree[m.geom_bodyid], dtype=bool)
 
-    def _contact_forces_world(self, idx: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-        """Forces (n, 3), world frame, that geom2 of each contact in ``idx`` receives from geom1."""
+    def _contact_forces_world(self, idx: npt.NDArray[np.intp], con: Any = None) -> npt.NDArray[np.float64]:
+        """Forces (n, 3), world frame, that geom2 of each contact in ``idx`` receives from geom1 (``con``:
+        the caller's view of ``data.contact``, taken once)."""
         d = self.data
-        con = d.contact  # each d.contact access builds a view: take it once
+        if con is None:
+            con = d.contact
         n = len(idx)
         local = np.zeros((n, 3))
         if int(self.model.opt.cone) == _ELLIPTIC:
@@ -645,22 +647,39 @@ class SimWorld:
     def ee_wrench(self, point_w: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
         """External wrench (6,) on the gripper from contacts, world frame: force (fx, fy, fz) in N and torque
         (tx, ty, tz) in N m about ``point_w`` (world position (3,) in m; default the TCP)."""
+        return self.contact_loads(point_w)[1]
+
+    def contact_loads(
+        self, point_w: npt.ArrayLike | None = None
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """(:meth:`pad_force_n`, :meth:`ee_wrench` about ``point_w``) of this step from one pass over the
+        contacts: the pad force (3,) in the sensor frame (fz < 0 pressing) and the external wrench (6,) on
+        the gripper in the world frame (N, N m). A task hook that needs both every physics step calls this."""
         with self.lock:
             d = self.data
-            out = np.zeros(6)
+            pad, wrench = np.zeros(3), np.zeros(6)
             if d.ncon == 0:
-                return out
+                return pad, wrench
             con = d.contact  # each d.contact access builds a view: take it once
-            in1_all = self._gripper_geoms[con.geom1]
-            idx = np.flatnonzero(in1_all != self._gripper_geoms[con.geom2])
+            g1, g2 = con.geom1, con.geom2
+            in1, in2 = self._gripper_geoms[g1], self._gripper_geoms[g2]
+            pad1, pad2 = g1 == self._pad_geom, g2 == self._pad_geom
+            # the pad's contacts include those with the gripper's own geoms, which the wrench leaves out
+            idx = np.flatnonzero((in1 != in2) | pad1 | pad2)
             if len(idx) == 0:
-                return out
-            f = self._contact_forces_world(idx)
-            f[in1_all[idx]] *= -1.0
-            point = d.xpos[self._gripper_body] if point_w is None else np.asarray(point_w, dtype=np.float64)
-            out[:3] = f.sum(axis=0)
-            out[3:] = _summed_cross(np.asarray(con.pos[idx]) - point, f)
-            return out
+                return pad, wrench
+            f = self._contact_forces_world(idx, con)  # on geom2, from geom1
+            on_pad = pad1[idx] | pad2[idx]
+            if on_pad.any():
+                f_pad = np.where(pad1[idx][:, None], -f, f)[on_pad].sum(axis=0)
+                pad = np.asarray(self.data.site_xmat[self._gel_site].reshape(3, 3).T @ f_pad, dtype=np.float64)
+            external = in1[idx] != in2[idx]
+            if external.any():
+                fe = np.where(in1[idx][:, None], -f, f)[external]
+                point = d.xpos[self._gripper_body] if point_w is None else np.asarray(point_w, dtype=np.float64)
+                wrench[:3] = fe.sum(axis=0)
+                wrench[3:] = _summed_cross(np.asarray(con.pos[idx[external]]) - point, fe)
+            return pad, wrench
 
     # ------------------------------------------------------------------ gripper
     def set_gripper_goal_ticks(self, ticks: int) -> None:
@@ -748,7 +767,7 @@ class SimWorld:
         idx = np.flatnonzero((g1 == self._pad_geom) | (con.geom2 == self._pad_geom))
         if len(idx) == 0:
             return np.zeros((0, 3)), np.zeros((0, 3))
-        f = self._contact_forces_world(idx)
+        f = self._contact_forces_world(idx, con)
         f[g1[idx] == self._pad_geom] *= -1.0
         return f, np.array(con.pos[idx], dtype=np.float64).reshape(-1, 3)
 

@@ -39,6 +39,9 @@ class TrainConfig:
     linear warm-up and cosine decay from ``lr``;
     ``grid_weight`` weighs the per-cell MSE of the normalised grids (the dense signal that teaches where force
     is) and ``total_weight`` the squared error of the channel totals (in units of ``total_scale_n``).
+    ``channel_weights`` (shear x, shear y, normal z) weigh each channel in both terms: behind an input stage
+    that removes the marker dots (:class:`~farm_core.force.preprocess.ContactHighPass`), shear is not
+    observable, and its irreducible error would otherwise make up nearly all of the loss.
     ``time_limit_s`` bounds the wall time: the cosine schedule then follows the larger of the step and the time
     fraction, so a slow machine still ends at the low learning rate (after fewer steps)."""
 
@@ -51,6 +54,7 @@ class TrainConfig:
     grid_weight: float = 100.0
     total_weight: float = 0.2
     total_scale_n: float = 5.0
+    channel_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     threads: int = 2
     seed: int = 0
     log_every: int = 20
@@ -121,6 +125,9 @@ def train_feats(
     model = model.train().to(memory_format=torch.channels_last)
     net: nn.Module = WindowedFeatsUNet(model, *window) if window is not None else model
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    channel_w = torch.tensor(cfg.channel_weights, dtype=torch.float32)
+    if channel_w.shape != (3,) or bool((channel_w < 0).any()) or not bool((channel_w > 0).any()):
+        raise ValueError(f"channel_weights must be 3 non-negative numbers, not all 0, got {cfg.channel_weights}")
 
     def progress_fraction(step: int) -> float:
         """Fraction of the run done: by steps, or by time when a time limit comes first."""
@@ -165,9 +172,9 @@ def train_feats(
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         out = net(x)
-        loss_grid = torch.mean((out - norm.normalize(target)) ** 2)
+        loss_grid = torch.mean(torch.mean((out - norm.normalize(target)) ** 2, dim=(0, 2, 3)) * channel_w)
         pred_tot = norm.unnormalize(out).sum(dim=(2, 3))
-        loss_tot = torch.mean(((pred_tot - target.sum(dim=(2, 3))) / cfg.total_scale_n) ** 2)
+        loss_tot = torch.mean(((pred_tot - target.sum(dim=(2, 3))) / cfg.total_scale_n) ** 2 * channel_w)
         loss = cfg.grid_weight * loss_grid + cfg.total_weight * loss_tot
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -128,14 +128,17 @@ class TaskEnv:
     def _post_step(self, world: SimWorld) -> None:
         m, d = world.model, world.data
         self.task.after_step(m, d)
-        fz = float(world.pad_force_n()[2])
-        self._peak_force_n = max(self._peak_force_n, -fz)
         limit = self.task.config.ee_torque_limit_nm
-        if self._safety is None and limit > 0:
-            torque = self.flange_torque_nm()
-            self._peak_torque_nm = max(self._peak_torque_nm, torque)
-            if torque > limit:
-                self._safety = f"end-effector torque {torque:.2f} N m exceeded the {limit:.2f} N m limit"
+        if self._safety is not None or limit <= 0:
+            self._peak_force_n = max(self._peak_force_n, -float(world.pad_force_n()[2]))
+            return
+        # both loads from one pass over the contacts: this runs every physics step
+        pad, wrench = world.contact_loads(d.site_xpos[self.task.rig.flange_site])
+        self._peak_force_n = max(self._peak_force_n, -float(pad[2]))
+        torque = float(np.sqrt(wrench[3] * wrench[3] + wrench[4] * wrench[4] + wrench[5] * wrench[5]))
+        self._peak_torque_nm = max(self._peak_torque_nm, torque)
+        if torque > limit:
+            self._safety = f"end-effector torque {torque:.2f} N m exceeded the {limit:.2f} N m limit"
 
     def _force_estimate_n(self) -> float:
         """The total normal force (N, FEATS sign) the gripper controller sees this tactile frame."""

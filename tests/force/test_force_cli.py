@@ -86,8 +86,10 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     more = tmp_path / "continued"
     args = ["force", "train", "--init", str(tmp_path / "sim_feats.safetensors"), "--out", str(more)]
     args += ["--samples", "4", "--steps", "1", "--batch-size", "2", "--eval-samples", "2", "--time-limit-s", "0"]
+    args += ["--channel-weights", "0.02", "0.02", "1", "--total-weight", "1"]
     assert main([*args, "--json"]) == 0
     chained = json.loads((more / "sim_feats.json").read_text())["training"]
+    assert chained["config"]["channel_weights"] == [0.02, 0.02, 1.0] and chained["config"]["total_weight"] == 1.0
     assert chained["init"] == str(tmp_path / "sim_feats.safetensors")
     assert chained["init_training"]["steps_done"] == 2 and "fz_mae_n" in chained["init_heldout"]
     assert json.loads((more / "sim_feats.json").read_text())["input_transform"] == cfg["input_transform"]
@@ -98,6 +100,12 @@ def test_train_refuses_a_position_code_without_the_highpass_stage(
 ) -> None:
     rc = main(["force", "train", "--out", str(tmp_path), "--position-code", "40", "--json"])
     assert rc == 2 and "--input-stage highpass" in capsys.readouterr().err
+    assert not (tmp_path / "sim_feats.safetensors").exists()
+
+
+def test_train_refuses_channel_weights_that_weigh_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["force", "train", "--out", str(tmp_path), "--channel-weights", "0", "0", "0", "--json"])
+    assert rc == 2 and "--channel-weights" in capsys.readouterr().err
     assert not (tmp_path / "sim_feats.safetensors").exists()
 
 

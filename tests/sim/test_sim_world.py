@@ -123,6 +123,33 @@ def test_ee_wrench_about_any_point_matches_the_per_contact_sum() -> None:
     np.testing.assert_allclose(at_flange[3:], at_tcp[3:] + np.cross(tcp - flange, at_tcp[:3]), atol=1e-12)
 
 
+def test_contact_loads_equal_the_pad_force_and_the_wrench() -> None:
+    """The one-pass loads a task hook reads every step equal pad_force_n and ee_wrench, in a squeeze."""
+    probe = SceneFragment(
+        name="probe",
+        worldbody='<body name="probe_box" pos="0.45 0.004 0.2634"><geom type="box" size="0.004 0.006 0.005"/></body>',
+    )
+    world = SimWorld(fragments=[probe])
+    assert all(not np.any(v) for v in world.contact_loads())
+    world.set_gripper_goal_ticks(3900)
+    world.step_for(0.8)
+    flange = np.array(world.data.site_xpos[ph.site_id(world.model, umi.FLANGE_SITE)])
+    pad, wrench = world.contact_loads(flange)
+    assert pad[2] < -0.1  # pressed
+    np.testing.assert_allclose(pad, world.pad_force_n(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        wrench,
+        ph.wrench_on(
+            world.model,
+            world.data,
+            ph.bodies_geoms(world.model, ph.subtree_bodies(world.model, ph.body_id(world.model, umi.GRIPPER_BODY))),
+            flange,
+        ),
+        rtol=1e-9,
+        atol=1e-12,
+    )
+
+
 def test_arm_follows_the_target_speed_limited() -> None:
     world = SimWorld()
     T = world.ee_pose()

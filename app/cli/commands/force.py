@@ -70,6 +70,17 @@ def register(sub: Any) -> None:
     )
     tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
     tr.add_argument(
+        "--channel-weights",
+        type=float,
+        nargs=3,
+        metavar=("SX", "SY", "NZ"),
+        default=None,
+        help="loss weights of shear x, shear y and normal z (default: TrainConfig.channel_weights)",
+    )
+    tr.add_argument(
+        "--total-weight", type=float, default=None, help="weight of the totals' loss (default: TrainConfig's)"
+    )
+    tr.add_argument(
         "--input-stage",
         choices=INPUT_STAGES,
         default=DEFAULT_INPUT_STAGE,
@@ -178,7 +189,15 @@ def _train(args: argparse.Namespace) -> int:
         pilot_imgs, pilot_grids = _draw_fn(args.seed + 1000)(300)
         norm = normalization_from_grids(pilot_grids)
         del pilot_imgs
-    extra_cfg = {"lr": args.lr} if args.lr else {}
+    extra_cfg: dict[str, Any] = {"lr": args.lr} if args.lr else {}
+    if args.channel_weights is not None:
+        if any(w < 0 for w in args.channel_weights) or not any(w > 0 for w in args.channel_weights):
+            raise ConfigurationError("--channel-weights takes 3 non-negative numbers, not all 0")
+        extra_cfg["channel_weights"] = tuple(args.channel_weights)
+    if args.total_weight is not None:
+        if args.total_weight < 0:
+            raise ConfigurationError("--total-weight must be >= 0")
+        extra_cfg["total_weight"] = args.total_weight
     cfg = TrainConfig(
         **extra_cfg,
         steps=args.steps,
