@@ -165,8 +165,9 @@ class ContactHighPass:
     def signal(self, frame: ImageU8) -> npt.NDArray[np.float32]:
         """240x320x3 uint8 RGB -> 240x320x3 float32 marker-free high-pass (grey levels, signed, before the
         gain; zero where nothing touches)."""
-        # OpenCV kernels and in-place updates: the same numbers as the numpy formulation in the class
-        # docstring at a third of its time (it runs on every frame in front of the estimator)
+        # OpenCV kernels throughout: the same numbers as the numpy formulation in the class docstring (IEEE
+        # products and quotients), without numpy's slow broadcasting over 3 channels (this runs on every
+        # frame in front of the estimator)
         f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
         gray = np.asarray(cv2.transform(f, _CHANNEL_MEAN), dtype=np.float32)
         threshold = self._blur(gray, 24.0)
@@ -177,10 +178,12 @@ class ContactHighPass:
         keep *= 1.0 / 255.0
         weight = self._blur(keep, 6.0)
         np.maximum(weight, 1e-3, out=weight)
-        gel = self._blur(f * keep[..., None], 6.0)
-        gel /= weight[..., None]  # dots filled from their surroundings (normalised convolution)
+        masked = np.asarray(cv2.multiply(f, cv2.merge((keep, keep, keep))), dtype=np.float32)
+        gel = self._blur(masked, 6.0)
+        # dots filled from their surroundings (normalised convolution)
+        gel = np.asarray(cv2.divide(gel, cv2.merge((weight, weight, weight))), dtype=np.float32)
         cv2.copyTo(f, keep_u8, gel)  # off the dots, the frame itself
-        gel -= self._blur(gel, self.sigma_px)
+        gel = np.asarray(cv2.subtract(gel, self._blur(gel, self.sigma_px)), dtype=np.float32)
         return gel
 
 
@@ -241,8 +244,7 @@ class CellAlignedHighPass:
         self._map_x = np.repeat(cols[None, :], head_h, axis=0)
         self._sigma_y = ANTIALIAS_SIGMA_PER_STEP * h / head_h
         self._sigma_x = ANTIALIAS_SIGMA_PER_STEP * w / head_w
-        # +0.5 so the truncating cast rounds
-        self._canvas = np.full((h, w, 3), CELL_ALIGNED_BACKGROUND_U8 + 0.5, np.float32)
+        self._canvas = np.full((h, w, 3), CELL_ALIGNED_BACKGROUND_U8, np.uint8)
 
     @property
     def content_region(self) -> Region:
@@ -259,10 +261,14 @@ class CellAlignedHighPass:
         """240x320x3 uint8 RGB -> 240x320x3 uint8: mid-grey, with the pad's gained high-pass resampled onto
         the head's 52x132 centre."""
         smooth = cv2.GaussianBlur(self.highpass.signal(frame), (0, 0), sigmaX=self._sigma_x, sigmaY=self._sigma_y)
-        small = cv2.remap(smooth, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        small = np.asarray(
+            cv2.remap(smooth, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+            dtype=np.float32,
+        )
+        small *= np.float32(self.gain)
+        small += np.float32(CELL_ALIGNED_BACKGROUND_U8 + 0.5)  # +0.5 so the truncating cast rounds
+        np.clip(small, 0, 255, out=small)
         out = self._canvas.copy()
         hh, hw = small.shape[:2]
-        region = out[self.top : self.top + hh, self.left : self.left + hw]
-        region += self.gain * small
-        np.clip(out, 0, 255, out=out)
-        return out.astype(np.uint8)
+        out[self.top : self.top + hh, self.left : self.left + hw] = small  # uint8 assignment truncates
+        return out

@@ -202,6 +202,26 @@ def test_cell_aligned_stage_puts_each_cell_where_its_output_is_read(gelsight_fix
         assert abs(mean_row - rows[i]) <= 1.0 and abs(mean_col - cols[j]) <= 1.0, (i, j, mean_row, mean_col)
 
 
+def test_cell_aligned_stage_equals_the_plain_formula(gelsight_fixtures: Path) -> None:
+    """mid-grey + gain * (anti-aliased high-pass sampled at the cell-aligned positions), rounded, in the
+    head's centre; mid-grey elsewhere: bit for bit, on real frames and a noisy one."""
+    from farm_core.force.preprocess import CELL_ALIGNED_BACKGROUND_U8, CellAlignedHighPass
+
+    stage = CellAlignedHighPass()
+    rng = np.random.default_rng(4)
+    for name in ("nocontact_rgb.png", "cuboid_10-2-284.png"):
+        frame = cv2.imread(str(gelsight_fixtures / name))[..., ::-1].copy()
+        noisy = np.clip(frame.astype(int) + rng.integers(-25, 26, frame.shape), 0, 255).astype(np.uint8)
+        for img in (frame, noisy):
+            smooth = cv2.GaussianBlur(stage.highpass.signal(img), (0, 0), sigmaX=stage._sigma_x, sigmaY=stage._sigma_y)
+            sampled = cv2.remap(smooth, stage._map_x, stage._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            expected = np.full((240, 320, 3), CELL_ALIGNED_BACKGROUND_U8, np.uint8)
+            r = stage.content_region
+            value = np.float32(CELL_ALIGNED_BACKGROUND_U8 + 0.5) + np.float32(stage.gain) * sampled
+            expected[r.r0 : r.r1, r.c0 : r.c1] = np.floor(np.clip(value, 0, 255)).astype(np.uint8)
+            assert np.array_equal(stage(img), expected)
+
+
 def test_cell_aligned_stage_round_trips_through_a_checkpoint(tmp_path: Path) -> None:
     from farm_core.force.estimator import load_input_transform, save_checkpoint
     from farm_core.force.network import FeatsUNet
