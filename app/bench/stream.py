@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="CPU threads of the view's FEATS estimator (default: the estimator's, the cores minus one)",
     )
     parser.add_argument(
+        "--thread-nice",
+        type=int,
+        default=None,
+        help="nice increment of the view's threads (default: LiveViewConfig.thread_nice; 0: the rig's priority)",
+    )
+    parser.add_argument(
         "--resend-unchanged",
         action="store_true",
         help="the view sends every sample's image, also one equal to the last sent (LiveViewConfig.resend_unchanged)",
@@ -275,6 +281,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             use_feats=not args.no_feats,
             feats_threads=args.feats_threads,
             resend_unchanged=args.resend_unchanged,
+            **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
         try:
@@ -350,6 +357,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "camera_resolution": [args.camera_width, args.camera_height],
         "force_source": force_source,
         "resend_unchanged": view_cfg.resend_unchanged,
+        "thread_nice": view_cfg.thread_nice,
         "feats_threads": view_cfg.feats_threads or default_threads(),
         "streams": streams,
         "server_cpu_baseline_cores": base_cpu,

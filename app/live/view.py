@@ -15,12 +15,14 @@ It runs its own viser server (its own port, loopback by default) and three threa
   ``live-feats-run`` then estimates the force of the newest tactile frame whenever it is free (a slow
   estimator skips frames, counted in ``feats_skipped``, and never holds up the tactile image).
 
-The image threads wait on the camera and the tactile sensor for their next frame (``Device.read``: always
-the newest frame, never a backlog); everything else is read with ``read_latest``, and the simulation's lock
-is waited for at most ``world_lock_timeout_s``. An image equal to the last one sent is not encoded or sent
-again. While no browser is connected the threads only look for one every ``idle_poll_s``. The view
-commands the rig only while a person has switched on hand control on a simulated rig and the runtime is
-idle or recording a person's episode (no scripted operator, no rollout, no e-stop).
+With ``thread_nice`` > 0 these threads run that many nice steps below the thread that made the view, so that
+on busy cores the simulation (and a recorder) come first. The image threads wait on the camera and the tactile
+sensor for their next frame (``Device.read``: always the newest frame, never a backlog); everything else is
+read with ``read_latest``, and the simulation's lock is waited for at most ``world_lock_timeout_s``. An image
+equal to the last one sent is not encoded or sent again. While no browser is connected the threads only look
+for one every ``idle_poll_s``. The view commands the rig only while a person has switched on hand control on a
+simulated rig and the runtime is idle or recording a person's episode (no scripted operator, no rollout, no
+e-stop).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import contextlib
 import importlib.util
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -123,6 +126,10 @@ class LiveViewConfig:
     #: browser on a small machine then decodes only what changed (with it on, the suite's browser tests
     #: on 2 cores, software WebGL and an embedded view, ran out of time)
     resend_unchanged: bool = False
+    #: nice increment of the view's own threads (images, force, FEATS runs), so that on busy cores the
+    #: rig's simulation and a recorder come first; 0 by default: on the 2-core machine, 5 raised the
+    #: simulated tactile rate by ~0.7 Hz but cost the force streams ~1 fps and ~15 ms p95 (bench stream)
+    thread_nice: int = 0
     force_ranges: ForceDisplayRanges = field(default_factory=ForceDisplayRanges)
     #: FEATS weights for the force estimate (None: the shipped sim-trained ones, see default_feats_weights)
     feats_weights: Path | None = None
@@ -457,7 +464,16 @@ class LiveView:
         self._wake.wait(self.config.idle_poll_s)
         return True
 
+    def _deprioritise(self) -> None:
+        """Lower the calling thread's scheduling priority by ``config.thread_nice`` (Linux: per thread)."""
+        if self.config.thread_nice <= 0:
+            return
+        with contextlib.suppress(AttributeError, OSError):
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + self.config.thread_nice)
+
     def _image_loop(self) -> None:
+        self._deprioritise()
         cfg = self.config
         next_scene = next_plot = 0.0
         while not self._stop.is_set():
@@ -480,6 +496,7 @@ class LiveView:
                 self._stop.wait(1.0)
 
     def _force_loop(self) -> None:
+        self._deprioritise()
         while not self._stop.is_set():
             if self._idle():
                 continue
@@ -627,6 +644,7 @@ class LiveView:
         self._apply_force(rig, frame, grid, fz, source)
 
     def _feats_loop(self) -> None:
+        self._deprioritise()
         while not self._stop.is_set():
             with self._feats_cond:
                 self._feats_cond.wait_for(lambda: self._feats_slot is not None or self._stop.is_set(), timeout=0.5)

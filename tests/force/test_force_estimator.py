@@ -34,13 +34,20 @@ def estimator() -> ForceEstimator:
 
 
 @pytest.fixture(scope="module")
-def heldout_errors(estimator: ForceEstimator) -> np.ndarray:
+def heldout_totals(estimator: ForceEstimator) -> tuple[np.ndarray, np.ndarray]:
+    """(estimated, true) totals (N x 3, N) of the held-out samples."""
     gen = TactileDataGenerator(seed=HELDOUT_SEED)
     samples = [gen.sample() for _ in range(HELDOUT_SAMPLES)]
     est = estimator.estimate_batch([s.image for s in samples])
     assert all(e.grid_n.shape == (3, 24, 32) for e in est)
     assert all(np.allclose(e.total_n, e.grid_n.reshape(3, -1).sum(1), atol=1e-3) for e in est)
-    return np.array([abs(e.fz_n - s.total_n[2]) for e, s in zip(est, samples, strict=True)])
+    return np.array([e.total_n for e in est]), np.array([s.total_n for s in samples])
+
+
+@pytest.fixture(scope="module")
+def heldout_errors(heldout_totals: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    est, true = heldout_totals
+    return np.abs(est[:, 2] - true[:, 2])
 
 
 def _rgb(path: Path) -> np.ndarray:
@@ -56,6 +63,19 @@ def test_shipped_weights_reproduce_their_recorded_heldout_error(heldout_errors: 
 @pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (80 + 90 min CPU) reach ~0.7 N, not 0.3 N")
 def test_shipped_weights_meet_the_target(heldout_errors: np.ndarray) -> None:
     assert float(heldout_errors.mean()) <= TARGET_FZ_MAE_N
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the cell-aligned input stage removes the marker dots, whose motion is the only trace of shear "
+    "in the image, so the sim-trained weights predict about zero shear",
+)
+def test_shipped_weights_estimate_shear(heldout_totals: tuple[np.ndarray, np.ndarray]) -> None:
+    """Shear totals explain at least half of the shear's spread (mean absolute error below half the mean
+    absolute shear, which predicting zero gets)."""
+    est, true = heldout_totals
+    for c in (0, 1):
+        assert np.abs(est[:, c] - true[:, c]).mean() <= 0.5 * np.abs(true[:, c]).mean()
 
 
 def test_real_press_reads_more_force_than_no_contact(estimator: ForceEstimator, gelsight_fixtures: Path) -> None:

@@ -5,6 +5,8 @@ while the lab runtime records a person's episode)."""
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -37,13 +39,14 @@ def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def _config(tmp_path: Path, resend_unchanged: bool = False) -> LiveViewConfig:
+def _config(tmp_path: Path, resend_unchanged: bool = False, thread_nice: int = 0) -> LiveViewConfig:
     # FEATS weights that do not exist: the view must fall back to the ground truth and say so
     return LiveViewConfig(
         port=0,
         feats_weights=tmp_path / "not-trained.safetensors",
         idle_poll_s=0.1,
         resend_unchanged=resend_unchanged,
+        thread_nice=thread_nice,
     )
 
 
@@ -59,7 +62,8 @@ def rig() -> Iterator[Rig]:
 
 @pytest.mark.parametrize("resend_unchanged", [True, False])
 def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, resend_unchanged: bool) -> None:
-    view = LiveView(RigOnlyRuntime(rig), _config(tmp_path, resend_unchanged))
+    # with resending, the view's threads also yield to the rig's (LiveViewConfig.thread_nice)
+    view = LiveView(RigOnlyRuntime(rig), _config(tmp_path, resend_unchanged, thread_nice=3 if resend_unchanged else 0))
     try:
         arrivals, on_message = image_arrivals(view)
         client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
@@ -84,6 +88,12 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, r
         finally:
             client.close()
         assert all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS)
+        # the view's threads run at the configured nice increment below the thread that made the view
+        own = {t.name: t.native_id for t in threading.enumerate() if t.name in ("live-images", "live-force")}
+        assert len(own) == 2
+        base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        for name, tid in own.items():
+            assert tid is not None and os.getpriority(os.PRIO_PROCESS, tid) == base + view.config.thread_nice, name
         # nothing touches the pad: every force grid after the first is zero again; sent again, or recorded
         # as unchanged when only changes are sent
         force_streams = ("shear_x", "shear_y", "normal_z")

@@ -21,9 +21,10 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         no_feats=True,
         feats_threads=1,
         resend_unchanged=True,
+        thread_nice=0,
     )
     res = stream_bench.run(args)
-    assert res["resend_unchanged"] is True
+    assert res["resend_unchanged"] is True and res["thread_nice"] == 0
     assert set(res["streams"]) == set(IMAGE_STREAMS)
     assert res["feats_threads"] == 1 and res["force_source"].startswith("simulator ground truth")
     for name in ("wrist", "tactile"):

@@ -5,7 +5,9 @@
   next to the input.
 * ``farm force train --out DIR [--samples N --steps N --eval-samples N] --json``: generate simulated pairs
   (``sim.tactile.dataset``), train the FEATS network on them, write ``sim_feats.safetensors`` + JSON config,
-  and report held-out errors. The shipped ``farm_core/force/weights/sim_feats.*`` came from the defaults.
+  and report held-out errors. ``--init`` continues from given weights (the JSON keeps the chain);
+  ``--channel-weights SX SY NZ`` and ``--total-weight`` weigh the loss's channels and totals. The shipped
+  ``farm_core/force/weights/sim_feats.*`` and the commands that made them are in the README.
 """
 
 from __future__ import annotations
