@@ -219,6 +219,11 @@ def _mat4(pos: npt.ArrayLike, rot: npt.ArrayLike) -> Mat4:
     return T
 
 
+def torque_magnitude_nm(wrench: npt.NDArray[np.float64]) -> float:
+    """|torque| (N m) of a wrench (6,) = (force, torque); written out, cheaper than np.linalg.norm for 3."""
+    return float(np.sqrt(wrench[3] * wrench[3] + wrench[4] * wrench[4] + wrench[5] * wrench[5]))
+
+
 def _summed_cross(r: npt.NDArray[np.float64], f: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """sum_i r_i x f_i (3,) of (n, 3) arrays, from the 3x3 matrix r^T f (one product instead of n crosses)."""
     m = r.T @ f
@@ -619,12 +624,10 @@ class SimWorld:
             in_tree[b] = a == body
         return np.asarray(in_tree[m.geom_bodyid], dtype=bool)
 
-    def _contact_forces_world(self, idx: npt.NDArray[np.intp], con: Any = None) -> npt.NDArray[np.float64]:
+    def _contact_forces_world(self, idx: npt.NDArray[np.intp], con: Any) -> npt.NDArray[np.float64]:
         """Forces (n, 3), world frame, that geom2 of each contact in ``idx`` receives from geom1 (``con``:
         the caller's view of ``data.contact``, taken once)."""
         d = self.data
-        if con is None:
-            con = d.contact
         n = len(idx)
         local = np.zeros((n, 3))
         if int(self.model.opt.cone) == _ELLIPTIC:
@@ -672,7 +675,7 @@ class SimWorld:
             on_pad = pad1[idx] | pad2[idx]
             if on_pad.any():
                 f_pad = np.where(pad1[idx][:, None], -f, f)[on_pad].sum(axis=0)
-                pad = np.asarray(self.data.site_xmat[self._gel_site].reshape(3, 3).T @ f_pad, dtype=np.float64)
+                pad = np.asarray(d.site_xmat[self._gel_site].reshape(3, 3).T @ f_pad, dtype=np.float64)
             external = in1[idx] != in2[idx]
             if external.any():
                 fe = np.where(in1[idx][:, None], -f, f)[external]

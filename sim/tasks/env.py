@@ -42,7 +42,7 @@ from farm_core.errors import ConfigurationError
 from sim.contact import TactileRenderer
 from sim.devices import SimGripper
 from sim.tasks.base import FloatArray, Outcome, Task
-from sim.world import SimWorld, WorldConfig
+from sim.world import SimWorld, WorldConfig, torque_magnitude_nm
 
 ACTION_DIM = len(ACTION_NAMES["farm"])
 Scheme = Literal["dual", "width", "binary"]
@@ -135,7 +135,7 @@ class TaskEnv:
         # both loads from one pass over the contacts: this runs every physics step
         pad, wrench = world.contact_loads(d.site_xpos[self.task.rig.flange_site])
         self._peak_force_n = max(self._peak_force_n, -float(pad[2]))
-        torque = float(np.sqrt(wrench[3] * wrench[3] + wrench[4] * wrench[4] + wrench[5] * wrench[5]))
+        torque = torque_magnitude_nm(wrench)
         self._peak_torque_nm = max(self._peak_torque_nm, torque)
         if torque > limit:
             self._safety = f"end-effector torque {torque:.2f} N m exceeded the {limit:.2f} N m limit"
@@ -148,8 +148,7 @@ class TaskEnv:
 
     def flange_torque_nm(self) -> float:
         """Magnitude of the external contact torque on the gripper about the arm flange (N m)."""
-        w = self.world.ee_wrench(self.world.data.site_xpos[self.task.rig.flange_site])
-        return float(np.sqrt(w[3] * w[3] + w[4] * w[4] + w[5] * w[5]))
+        return torque_magnitude_nm(self.world.ee_wrench(self.world.data.site_xpos[self.task.rig.flange_site]))
 
     # -- gym API ------------------------------------------------------------------------------------
     def reset(
