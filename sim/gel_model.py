@@ -48,24 +48,21 @@ def press_depth_m(height_m: F32, force_n: float, stiffness: float, max_depth_m: 
     ``height_m``: object surface height above the gel plane per pixel (negative where MuJoCo's contact
     penetrates). Returns ``max_depth_m`` + min(height) when even that cannot reach the force.
     """
-    h = np.asarray(height_m, dtype=np.float64)
+    h = np.asarray(height_m, dtype=np.float64).ravel()
     base = float(h.min())
     if force_n <= 0.0 or not np.isfinite(base):
         return 0.0
-
-    def force(d: float) -> float:
-        return float(stiffness * np.clip(d - h, 0.0, None).sum() * pixel_area_m2)
-
     lo, hi = max(base, -max_depth_m), max(base, 0.0) + max_depth_m
-    if force(hi) <= force_n:
-        return hi
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        if force(mid) < force_n:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
+    # sum(clip(d - h, 0)) is piecewise linear in d with a knee at each height: with the heights sorted
+    # (hs) and their running sums (cs), it is (j + 1) d - cs[j] for hs[j] <= d <= hs[j + 1], so the depth
+    # follows exactly from the last knee below the target
+    target = force_n / (stiffness * pixel_area_m2)
+    hs = np.sort(h)
+    cs = np.cumsum(hs)
+    knees = np.arange(1, hs.size + 1) * hs - cs  # the sum at d = hs[j]
+    j = int(np.searchsorted(knees, target, side="right")) - 1
+    d = (target + float(cs[j])) / (j + 1)
+    return float(min(max(d, lo), hi))
 
 
 def gel_contact_from_height(height_m: F32, force_pad_n: npt.ArrayLike, config: GelModelConfig) -> GelContact:
@@ -104,14 +101,18 @@ def _shear_field(depth: F32, f: F64, config: GelModelConfig) -> F32 | None:
     ft = float(np.hypot(f[0], f[1]))
     if ft <= 0.0:
         return None
-    contact = (depth > 0.02 * float(depth.max())).astype(np.float32)
-    area = float(contact.sum()) * PIXEL_SIZE_M**2
+    # float32 throughout and OpenCV kernels: this runs on every simulated tactile frame
+    mask = depth > np.float32(0.02 * float(depth.max()))
+    area = float(np.count_nonzero(mask)) * PIXEL_SIZE_M**2
     if area <= 0.0:
         return None
+    contact = mask.astype(np.float32)
     u0 = min(ft / (config.shear_stiffness_n_per_m3 * area), config.max_shear_disp_m)
-    ux, uy = u0 * f[0] / ft, u0 * f[1] / ft
+    ux, uy = u0 * float(f[0]) / ft, u0 * float(f[1]) / ft
     # the wide drag profile (sigma 6 px) is smooth: blur at quarter resolution and upsample (16x cheaper)
     small = cv2.resize(contact, (IMAGE_COLS // 4, IMAGE_ROWS // 4), interpolation=cv2.INTER_AREA)
     drag = cv2.resize(cv2.GaussianBlur(small, (0, 0), 1.5), (IMAGE_COLS, IMAGE_ROWS), interpolation=cv2.INTER_LINEAR)
-    drag = np.clip(drag / max(float(drag.max()), 1e-6), 0, 1) * 0.5 + contact * 0.5
-    return np.stack([drag * ux, drag * uy], axis=-1).astype(np.float32)
+    drag = np.asarray(drag, np.float32) * np.float32(1.0 / max(float(drag.max()), 1e-6))
+    np.clip(drag, 0, 1, out=drag)
+    drag = drag * np.float32(0.5) + contact * np.float32(0.5)
+    return np.asarray(cv2.merge((drag * np.float32(ux), drag * np.float32(uy))), np.float32)

@@ -270,6 +270,7 @@ class SimWorld:
         self._gel_site = m.site(umi.GEL_SITE).id
         self._gel_cam = m.camera(umi.GEL_CAMERA).id
         self._gripper_geoms = self._subtree_geoms(self._gripper_body)
+        self._gripper_geom_set = frozenset(np.flatnonzero(self._gripper_geoms).tolist())
         self._stroke_m = cfg.model.stroke_per_finger_m
         self.true_width_map = WidthMap(
             ticks_at_zero=float(cfg.ticks_max),
@@ -658,31 +659,52 @@ class SimWorld:
         """(:meth:`pad_force_n`, :meth:`ee_wrench` about ``point_w``) of this step from one pass over the
         contacts: the pad force (3,) in the sensor frame (fz < 0 pressing) and the external wrench (6,) on
         the gripper in the world frame (N, N m). A task hook that needs both every physics step calls this."""
+        # a loop over plain floats: with the few contacts a grasp has, each numpy call here costs more than
+        # the arithmetic it does, and this runs every physics step
         with self.lock:
             d = self.data
-            pad, wrench = np.zeros(3), np.zeros(6)
-            if d.ncon == 0:
-                return pad, wrench
+            ncon = int(d.ncon)
+            if ncon == 0:
+                return np.zeros(3), np.zeros(6)
             con = d.contact  # each d.contact access builds a view: take it once
-            g1, g2 = con.geom1, con.geom2
-            in1, in2 = self._gripper_geoms[g1], self._gripper_geoms[g2]
-            pad1, pad2 = g1 == self._pad_geom, g2 == self._pad_geom
-            # the pad's contacts include those with the gripper's own geoms, which the wrench leaves out
-            idx = np.flatnonzero((in1 != in2) | pad1 | pad2)
-            if len(idx) == 0:
-                return pad, wrench
-            f = self._contact_forces_world(idx, con)  # on geom2, from geom1
-            on_pad = pad1[idx] | pad2[idx]
-            if on_pad.any():
-                f_pad = np.where(pad1[idx][:, None], -f, f)[on_pad].sum(axis=0)
-                pad = np.asarray(d.site_xmat[self._gel_site].reshape(3, 3).T @ f_pad, dtype=np.float64)
-            external = in1[idx] != in2[idx]
-            if external.any():
-                fe = np.where(in1[idx][:, None], -f, f)[external]
-                point = d.xpos[self._gripper_body] if point_w is None else np.asarray(point_w, dtype=np.float64)
-                wrench[:3] = fe.sum(axis=0)
-                wrench[3:] = _summed_cross(np.asarray(con.pos[idx[external]]) - point, fe)
-            return pad, wrench
+            g1s, g2s = con.geom1.tolist(), con.geom2.tolist()
+            in_gripper, pad_geom = self._gripper_geom_set, self._pad_geom
+            frames: list[list[float]] | None = None
+            pos: list[list[float]] = []
+            buf = self._force_buf
+            m = self.model
+            px = py = pz = 0.0  # pad force, world frame
+            fx = fy = fz = tx = ty = tz = 0.0  # external wrench on the gripper, world frame
+            ox = oy = oz = 0.0
+            for i in range(ncon):
+                g1, g2 = g1s[i], g2s[i]
+                in1, in2 = g1 in in_gripper, g2 in in_gripper
+                pad1, pad2 = g1 == pad_geom, g2 == pad_geom
+                # the pad's contacts include those with the gripper's own geoms, which the wrench leaves out
+                if in1 == in2 and not (pad1 or pad2):
+                    continue
+                if frames is None:
+                    frames, pos = con.frame.tolist(), con.pos.tolist()
+                    origin = d.xpos[self._gripper_body] if point_w is None else np.asarray(point_w, dtype=np.float64)
+                    ox, oy, oz = (float(v) for v in origin)
+                mujoco.mj_contactForce(m, d, i, buf)  # contact frame: normal, tangent 1, tangent 2
+                n, t1, t2 = float(buf[0]), float(buf[1]), float(buf[2])
+                fr = frames[i]
+                # on geom2, from geom1, world frame (the frame's rows are the contact axes)
+                wx = fr[0] * n + fr[3] * t1 + fr[6] * t2
+                wy = fr[1] * n + fr[4] * t1 + fr[7] * t2
+                wz = fr[2] * n + fr[5] * t1 + fr[8] * t2
+                if pad1 or pad2:
+                    sign = -1.0 if pad1 else 1.0
+                    px, py, pz = px + sign * wx, py + sign * wy, pz + sign * wz
+                if in1 != in2:
+                    sign = -1.0 if in1 else 1.0
+                    ex, ey, ez = sign * wx, sign * wy, sign * wz
+                    rx, ry, rz = pos[i][0] - ox, pos[i][1] - oy, pos[i][2] - oz
+                    fx, fy, fz = fx + ex, fy + ey, fz + ez
+                    tx, ty, tz = tx + ry * ez - rz * ey, ty + rz * ex - rx * ez, tz + rx * ey - ry * ex
+            pad = np.asarray(d.site_xmat[self._gel_site].reshape(3, 3).T @ np.array([px, py, pz]), dtype=np.float64)
+            return pad, np.array([fx, fy, fz, tx, ty, tz])
 
     # ------------------------------------------------------------------ gripper
     def set_gripper_goal_ticks(self, ticks: int) -> None:

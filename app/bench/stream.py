@@ -264,6 +264,17 @@ def _thread_cpu_s(proc: psutil.Process, exclude: set[int]) -> dict[int, float]:
     return {t.id: float(t.user_time + t.system_time) for t in proc.threads() if t.id not in exclude}
 
 
+def _cpu_by_thread_name(before: dict[int, float], after: dict[int, float], elapsed_s: float) -> dict[str, float]:
+    """Cores used per Python thread name between two :func:`_thread_cpu_s` readings; threads Python did not
+    start (OpenVINO's and OpenCV's workers, Mesa's rasteriser) are summed under ``native``."""
+    names = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+    out: dict[str, float] = {}
+    for tid, cpu in after.items():
+        name = names.get(tid, "native")
+        out[name] = out.get(name, 0.0) + (cpu - before.get(tid, 0.0)) / elapsed_s
+    return {k: round(v, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v >= 0.0005}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     proc = psutil.Process()
     progress(f"scripted expert demonstrating '{args.task}' in real time")
@@ -298,12 +309,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             load0 = os.getloadavg()[0]
             c0, t0 = _cpu_s(proc), time.monotonic()
             threads0 = _thread_cpu_s(proc, not_view)
+            all0 = _thread_cpu_s(proc, set())
             produced0 = {k: d.sample_count for k, d in (("camera", rig.camera), ("tactile", rig.tactile)) if d}
             start_ns = time.monotonic_ns()
             time.sleep(args.seconds)
             elapsed = time.monotonic() - t0
             view_cpu = (_cpu_s(proc) - c0) / elapsed
             threads1 = _thread_cpu_s(proc, not_view)
+            by_name = _cpu_by_thread_name(all0, _thread_cpu_s(proc, set()), elapsed)
             # the view's and viser's threads (new ones count from zero): the streaming cost itself
             view_threads_cpu = sum(v - threads0.get(k, 0.0) for k, v in threads1.items()) / elapsed
             end_ns = time.monotonic_ns()
@@ -365,6 +378,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "server_cpu_cost_cores": cost,
         # CPU of the view's own threads and viser's (encoding, websocket), measured per thread
         "view_threads_cpu_cores": view_threads_cpu,
+        # every thread of the process while streaming (the simulation and the bench's client too), by name
+        "thread_cpu_cores": by_name,
         "server_cpu_ms_per_frame": 1000.0 * view_threads_cpu / frames_per_s if frames_per_s > 0 else None,
         # frames per second one free core could stream at that cost (the load-independent figure)
         "frames_per_core_s": frames_per_s / view_threads_cpu if view_threads_cpu > 0 else None,

@@ -132,18 +132,23 @@ def appearance_from_frame(rgb: U8, dot_ratio: float = 0.85) -> Appearance:
     return Appearance(gel_rgb=gel.astype(np.float32), dot_alpha=alpha.astype(np.float32), dot_rgb=dot_rgb)
 
 
+def _light_matrix(lights: tuple[Light, ...]) -> F32:
+    """3x3 map from (nx, ny, nz - 1) of a gel normal to the RGB change it causes: the lights' gains times
+    their directions, summed over the lights (shading is linear in the normal)."""
+    m = np.zeros((3, 3), np.float64)
+    for light in lights:
+        m += np.outer(np.asarray(light.rgb, dtype=np.float64), light.direction().astype(np.float64))
+    return m.astype(np.float32)
+
+
 def _shading(depth_px: F32, lights: tuple[Light, ...]) -> tuple[F32, F32]:
     """Colour change (HxWx3, grey levels) from the flat gel, and the normals' z component."""
     gy, gx = np.gradient(depth_px)
     # gel surface z = -depth: normal ~ (d depth/dx, d depth/dy, 1)
-    inv = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
-    nx, ny, nz = gx * inv, gy * inv, inv
-    out = np.zeros((*depth_px.shape, 3), dtype=np.float32)
-    for light in lights:
-        lx, ly, lz = light.direction()
-        delta = nx * lx + ny * ly + (nz - 1.0) * lz
-        out += delta[..., None] * np.asarray(light.rgb, dtype=np.float32)
-    return out, nz.astype(np.float32)
+    nz = np.asarray(1.0 / np.sqrt(gx * gx + gy * gy + 1.0), np.float32)
+    normals = cv2.merge((gx * nz, gy * nz, nz - 1.0))
+    # one 3x3 colour transform per pixel instead of a broadcast pass per light and channel
+    return np.asarray(cv2.transform(normals, _light_matrix(lights)), np.float32), nz
 
 
 class GelSightRenderer:
@@ -155,6 +160,8 @@ class GelSightRenderer:
         self._rng = np.random.default_rng(self.config.seed)
         ys, xs = np.mgrid[0:IMAGE_ROWS, 0:IMAGE_COLS].astype(np.float32)
         self._xs, self._ys = xs, ys
+        self._tint = np.empty((IMAGE_ROWS, IMAGE_COLS, 3), np.float32)
+        self._tint[:] = np.asarray(self.config.contact_tint_rgb, dtype=np.float32)
         self._flat_img: F32 | None = None
 
     def with_(self, appearance: Appearance | None = None, **config: object) -> GelSightRenderer:
@@ -177,20 +184,27 @@ class GelSightRenderer:
             raise ValueError(f"depth_m has shape {depth.shape}, expected ({IMAGE_ROWS}, {IMAGE_COLS})")
         cfg = self.config
         shear_px: F32 | None = None
+        moved: F32 | None = None  # per pixel, the larger of the two marker displacement components (px)
         if shear_m is not None:
-            shear_px = np.asarray(shear_m, dtype=np.float32) / np.float32(PIXEL_SIZE_M)
-            if shear_px.shape != (IMAGE_ROWS, IMAGE_COLS, 2):
-                raise ValueError(f"shear_m has shape {shear_px.shape}, expected ({IMAGE_ROWS}, {IMAGE_COLS}, 2)")
-            if np.abs(shear_px).max() <= SHEAR_VISIBLE_PX:
-                shear_px = None
+            shear = np.asarray(shear_m, dtype=np.float32)
+            if shear.shape != (IMAGE_ROWS, IMAGE_COLS, 2):
+                raise ValueError(f"shear_m has shape {shear.shape}, expected ({IMAGE_ROWS}, {IMAGE_COLS}, 2)")
+            sx, sy = cv2.split(shear)
+            moved = np.asarray(cv2.max(np.abs(sx), np.abs(sy)), np.float32) / np.float32(PIXEL_SIZE_M)
+            if cv2.minMaxLoc(moved)[1] > SHEAR_VISIBLE_PX:
+                shear_px = shear / np.float32(PIXEL_SIZE_M)
+            else:
+                moved = None
         img = self._flat.copy()
-        box = _changed_box(depth, shear_px, cfg.gel_smoothing_px)
+        box = _changed_box(depth, moved, cfg.gel_smoothing_px)
         if box is not None:
             r0, r1, c0, c1 = box
             img[r0:r1, c0:c1] = self._render_region(depth, shear_px, box)
         if cfg.noise_std > 0:
-            img += _noise_window(self._rng) * np.float32(cfg.noise_std)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+            cv2.scaleAdd(_noise_window(self._rng), float(cfg.noise_std), img, dst=img)
+        img += np.float32(0.5)  # so the truncating cast rounds
+        np.clip(img, 0, 255, out=img)
+        return img.astype(np.uint8)
 
     @property
     def _flat(self) -> F32:
@@ -215,8 +229,10 @@ class GelSightRenderer:
         depth_px = depth_px[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
         shade, _ = _shading(depth_px, cfg.lights)
         gel = app.gel_rgb[r0:r1, c0:c1] + shade
-        touch = np.clip(depth_px / np.float32(cfg.contact_depth_px), 0.0, 1.0)[..., None] * cfg.contact_whitening
-        gel = gel * (1 - touch) + np.asarray(cfg.contact_tint_rgb, dtype=np.float32) * touch
+        touch = np.clip(depth_px / np.float32(cfg.contact_depth_px), 0.0, 1.0) * np.float32(cfg.contact_whitening)
+        # per-channel weights as 3-channel images: numpy broadcasting over a last axis of 3 is slow
+        t = cv2.merge((touch, touch, touch))
+        gel = gel * (1 - t) + self._tint[r0:r1, c0:c1] * t
         if shear_px is not None:
             mx = self._xs[r0:r1, c0:c1] - shear_px[r0:r1, c0:c1, 0]
             my = self._ys[r0:r1, c0:c1] - shear_px[r0:r1, c0:c1, 1]
@@ -229,8 +245,8 @@ class GelSightRenderer:
             )
         else:
             alpha, dot_rgb = app.dot_alpha[r0:r1, c0:c1], app.dot_rgb[r0:r1, c0:c1]
-        dot = dot_rgb + shade * cfg.dot_shading
-        a = alpha[..., None]
+        dot = dot_rgb + shade * np.float32(cfg.dot_shading)
+        a = cv2.merge((alpha, alpha, alpha))
         return np.asarray(gel * (1 - a) + dot * a, dtype=np.float32)
 
 
@@ -260,21 +276,22 @@ def _blur_reach_px(sigma_px: float) -> int:
     return int(np.ceil(4 * sigma_px)) + 1 if sigma_px > 0 else 0
 
 
-def _changed_box(depth: F32, shear_px: F32 | None, smoothing_px: float) -> tuple[int, int, int, int] | None:
+def _changed_box(depth: F32, moved_px: F32 | None, smoothing_px: float) -> tuple[int, int, int, int] | None:
     """Rows r0:r1 and columns c0:c1 (half-open) outside which the frame equals the no-contact image: the
-    indentation grown by the smoothing's reach and the gradient's stencil, and the displaced markers."""
+    indentation grown by the smoothing's reach and the gradient's stencil, and the displaced markers
+    (``moved_px``: per pixel the larger marker displacement component, px)."""
     mask = depth > 0
-    if shear_px is not None:
-        mask = mask | (np.abs(shear_px).max(axis=2) > SHEAR_VISIBLE_PX)
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
+    if moved_px is not None:
+        mask |= moved_px > SHEAR_VISIBLE_PX
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))  # the box of the nonzero pixels
+    if w == 0 or h == 0:
         return None
     grow = _blur_reach_px(smoothing_px) + 1  # plus the gradient's one-pixel stencil
     return (
-        max(0, int(rows[0]) - grow),
-        min(IMAGE_ROWS, int(rows[-1]) + 1 + grow),
-        max(0, int(cols[0]) - grow),
-        min(IMAGE_COLS, int(cols[-1]) + 1 + grow),
+        max(0, y - grow),
+        min(IMAGE_ROWS, y + h + grow),
+        max(0, x - grow),
+        min(IMAGE_COLS, x + w + grow),
     )
 
 

@@ -36,3 +36,5 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
     assert set(res["targets_on_current_images"]) == {"current_fps>=25", "p95_latency_ms<=100 where sent"}
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
+    # the simulation runs on the demonstration's thread, the view on its own named threads
+    assert res["thread_cpu_cores"]["expert-demo"] > 0 and res["thread_cpu_cores"]["live-images"] > 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sim.devices import SimTactile
-from sim.gel_model import GelModelConfig, gel_contact_from_height
+from sim.gel_model import GelModelConfig, gel_contact_from_height, press_depth_m
 from sim.gel_pad import CELL_SIZE_M, GRID_COLS, GRID_ROWS, PIXEL_SIZE_M
 from sim.models import SceneFragment
 from sim.models.umi import PAD_GEOM
@@ -110,6 +110,24 @@ def test_gel_indentation_follows_the_gel_model_and_shear_drags_the_gel() -> None
     pressed = gel.stiffness_n_per_m3 * float(contact.depth_m.sum(dtype=np.float64)) * PIXEL_SIZE_M**2
     assert pressed == pytest.approx(abs(fz), rel=0.1)
     assert 0.0 < contact.depth_m.max() <= gel.max_depth_m + 1e-6
+
+
+def test_press_depth_balances_the_force_or_stops_at_the_cap() -> None:
+    """The closed-form press depth is where the gel's Winkler force equals the pad force."""
+    rng = np.random.default_rng(4)
+    k, area, cap = 3.0e8, (5 * PIXEL_SIZE_M) ** 2, 1.6e-3
+    for _ in range(20):
+        h = rng.uniform(-0.2e-3, 2e-3, (48, 64)).astype(np.float32)
+        force = float(rng.uniform(0.05, 20.0))
+        d = press_depth_m(h, force, k, cap, area)
+        reached = k * float(np.clip(d - h.astype(np.float64), 0.0, None).sum()) * area
+        if d < float(h.min()) + cap - 1e-12:
+            assert reached == pytest.approx(force, rel=1e-9)
+        else:  # even the deepest press allowed cannot reach the force
+            assert reached <= force * (1 + 1e-9)
+    flat = np.full((48, 64), 1e-3, np.float32)
+    assert press_depth_m(flat, 1e6, k, cap, area) == pytest.approx(1e-3 + cap)
+    assert press_depth_m(flat, 0.0, k, cap, area) == 0.0
 
 
 def test_gel_model_shear_follows_the_tangential_force() -> None:
