@@ -9,6 +9,9 @@ only when it differs from the last one, so a stream's fps is bounded by what the
 with ``--resend-unchanged`` (``LiveViewConfig.resend_unchanged``) it sends every sample's image.
 The targets are checked on ``fps``, the images actually received (``targets``), and also on what the
 client shows (``targets_on_current_images``: ``current_fps``, and the latency of the images that were sent).
+``delivered_fraction`` is ``fps`` over the rate its source produced: the tactile sensor runs at 25 Hz, so its
+streams meet ``fps >= 25`` only when every frame arrives and the window's rounding falls the right way.
+``thread_cpu_cores`` breaks the process's CPU down by thread name.
 Latency is from the sample's capture (carried
 from the device clock to the host clock) to the arrival at the client of the newest update sent before it.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
@@ -329,6 +332,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             client.close()
             streams: dict[str, Any] = {}
             for name in IMAGE_STREAMS:
+                source = "camera" if name == "wrist" else "tactile"
                 got = [t for t in arrivals[name] if start_ns <= t <= end_ns]
                 sends = [s for s in view.stats[name].sends if s[0] >= start_ns - 1_000_000_000]
                 lat = latencies_ms(got, sends)
@@ -345,6 +349,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
                     "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,
                     "received": len(got),
+                    # of the images the rig produced for this stream: 1.0 when every sample reached the
+                    # client (a sensor at 25 Hz then gives fps of 25 +- the window's rounding)
+                    "delivered_fraction": len(got) / elapsed / produced[source] if produced.get(source) else None,
                 }
             force_source = view.force_source.detail
         finally:

@@ -9,16 +9,47 @@ pick bf16 on CPUs that have it, which moves the grids by more than the 1% the es
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 import threading
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
+from farm_core.cache import cache_dir
 from farm_core.errors import DataError
 from farm_core.force.network import INPUT_SIZE, OUTPUT_SIZE
+
+log = logging.getLogger(__name__)
+
+#: the sources whose code the converted graph is made of: a change to either makes a new cache entry
+_NETWORK_SOURCES = ("network.py", "windowed.py")
+
+
+def conversion_key(model: torch.nn.Module, ov_version: str) -> str:
+    """A digest of what OpenVINO's conversion of ``model`` depends on: every parameter and buffer, the
+    module's class and its own settings (a windowed network's plan and background), the network's source
+    code and the OpenVINO version."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{ov_version}|{type(model).__qualname__}".encode())
+    for attr in ("background", "_plan", "input_hw"):
+        if hasattr(model, attr):
+            h.update(repr(getattr(model, attr)).encode())
+    here = Path(__file__).resolve().parent
+    for name in _NETWORK_SOURCES:
+        h.update((here / name).read_bytes())
+    for key, value in sorted(model.state_dict(keep_vars=False).items()):
+        h.update(key.encode())
+        h.update(value.detach().to("cpu").contiguous().numpy().tobytes())
+    for key, buf in sorted(model.named_buffers()):
+        h.update(key.encode())
+        h.update(buf.detach().to("cpu").contiguous().numpy().tobytes())
+    return h.hexdigest()
+
 
 #: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
 _COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
@@ -37,9 +68,13 @@ class OpenVinoRunner:
     infer request serves one call at a time, and the estimator is shared by the view, recorder and
     controller threads.
     ``threads`` caps OpenVINO's CPU threads (like ``torch.set_num_threads``).
+
+    The conversion (a TorchScript trace and OpenVINO's frontend: about 6 s of CPU on 2 cores) is kept in
+    ``cache_dir("openvino")`` under :func:`conversion_key`, so a later process with the same weights and
+    code reads the converted graph instead (``cache=False`` always converts).
     """
 
-    def __init__(self, model: torch.nn.Module, threads: int) -> None:
+    def __init__(self, model: torch.nn.Module, threads: int, cache: bool = True) -> None:
         # model conversion would otherwise start HTTPS requests to OpenVINO's usage telemetry: a lab tool
         # does not phone home (set OPENVINO_TELEMETRY_OPTOUT=0 to allow it)
         os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
@@ -49,12 +84,38 @@ class OpenVinoRunner:
             raise DataError("the 'openvino' FEATS backend needs the openvino package (pip install openvino)") from err
         self._ov = ov
         self._core = ov.Core()
-        example = torch.zeros(1, 3, *INPUT_SIZE)
-        with torch.no_grad():
-            self._model = ov.convert_model(model.eval(), example_input=example)
+        #: where the converted graph came from: "converted" or "cache"
+        self.source = "converted"
+        self._model = self._converted(model.eval(), cache)
         self._config = dict(_COMPILE_CONFIG, INFERENCE_NUM_THREADS=max(1, int(threads)))
         self._requests: dict[bool, Any] = {}
         self._lock = threading.Lock()
+
+    def _converted(self, model: torch.nn.Module, cache: bool) -> Any:
+        ov = self._ov
+        path: Path | None = None
+        if cache:
+            path = cache_dir("openvino") / f"feats-{conversion_key(model, ov.__version__)}.xml"
+            if path.is_file():
+                try:
+                    converted = self._core.read_model(str(path))
+                    self.source = "cache"
+                    return converted
+                except Exception as err:  # a damaged entry: convert again and replace it
+                    log.warning("converted FEATS graph %s is unreadable (%s); converting again", path, err)
+        with torch.no_grad():
+            converted = ov.convert_model(model, example_input=torch.zeros(1, 3, *INPUT_SIZE))
+        if path is not None:
+            try:
+                # fp32 weights as they are (save_model would halve them to fp16 by default); written under
+                # temporary names and renamed, the .xml last, so a reader never finds half an entry
+                tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}-{threading.get_ident()}.xml")
+                ov.save_model(converted, str(tmp), compress_to_fp16=False)
+                os.replace(tmp.with_suffix(".bin"), path.with_suffix(".bin"))
+                os.replace(tmp, path)
+            except OSError as err:  # a read-only or full cache only costs the next start its conversion
+                log.warning("could not keep the converted FEATS graph in %s: %s", path.parent, err)
+        return converted
 
     def _request(self, u8: bool) -> Any:
         req = self._requests.get(u8)

@@ -48,6 +48,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from farm_core.cache import cache_dir
 from sim.gel_pad import FIELD_HEIGHT_M, FIELD_WIDTH_M
 
 GRIPPER_BODY = "gripper"
@@ -142,11 +143,7 @@ class SceneFragment:
 
 def asset_cache_dir() -> Path:
     """Folder for generated textures: ``$FARM_CACHE_DIR/sim_assets`` or ``~/.cache/farm-lab/sim_assets``."""
-    root = os.environ.get("FARM_CACHE_DIR")
-    base = Path(root) if root else Path.home() / ".cache" / "farm-lab"
-    path = base / "sim_assets"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
+    return cache_dir("sim_assets")
 
 
 def aruco_marker_png(marker_id: int, module_px: int = 16) -> Path:

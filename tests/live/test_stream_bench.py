@@ -34,6 +34,7 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         # what the client was kept current with is what it received plus what it already showed; every
         # sample is sent, so nothing counts as unchanged
         assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
+        assert s["delivered_fraction"] is not None and 0 < s["delivered_fraction"] <= 1.1
     assert set(res["targets_on_current_images"]) == {"current_fps>=25", "p95_latency_ms<=100 where sent"}
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
     # the simulation runs on the demonstration's thread, the view on its own named threads
