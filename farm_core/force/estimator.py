@@ -23,6 +23,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
+from farm_core.force.marker_shear import MarkerShear
 from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
 from farm_core.force.preprocess import (
@@ -129,6 +130,20 @@ def load_input_transform(weights: str | Path) -> InputTransform | None:
     return BackgroundSwap(np.ascontiguousarray(bgr[..., ::-1]), float(spec.get("sigma_px", 24.0)))
 
 
+#: the config key of the marker-motion shear of a checkpoint whose input stage hides the marker dots
+MARKER_SHEAR_KEY = "marker_shear"
+
+
+def load_marker_shear(weights: str | Path) -> MarkerShear | None:
+    """The marker-motion shear named by a checkpoint's JSON config (``"marker_shear": {"reference_px":
+    [[x, y], ...], "gain_n_per_px3": ..}``, see :mod:`farm_core.force.marker_shear`), or None."""
+    cfg_path = checkpoint_config_path(weights)
+    if Path(weights).suffix != ".safetensors" or not cfg_path.is_file():
+        return None
+    spec = json.loads(cfg_path.read_text()).get(MARKER_SHEAR_KEY)
+    return MarkerShear.from_dict(spec) if spec else None
+
+
 def save_checkpoint(
     model: FeatsUNet,
     norm: ForceNormalization,
@@ -200,6 +215,10 @@ class ForceEstimator:
     Behind the cell-aligned input stage, whose output is one grey outside the head's centre, the network
     runs as :class:`~farm_core.force.windowed.WindowedFeatsUNet` (the same outputs for 47% of the
     multiply-adds) unless ``windowed=False``; :attr:`model` is always the FEATS module itself.
+
+    ``shear`` (a :class:`~farm_core.force.marker_shear.MarkerShear`): the shear channels come from the
+    marker dots' motion instead of the network (for checkpoints whose input stage hides the dots); the
+    normal channel stays the network's.
     """
 
     def __init__(
@@ -211,6 +230,7 @@ class ForceEstimator:
         input_transform: InputTransform | None = None,
         threads: int | None = None,
         windowed: bool = True,
+        shear: MarkerShear | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise DataError(f"unknown FEATS backend '{backend}' (choose one of {', '.join(BACKENDS)})")
@@ -231,6 +251,7 @@ class ForceEstimator:
             self.net = WindowedFeatsUNet(self.model, region, CELL_ALIGNED_BACKGROUND_U8 / 255.0).to(self.device).eval()
         self.normalization = normalization
         self.input_transform = input_transform
+        self.shear = shear
         self.threads = threads
         self._runner: Any = None
         self._runner_lock = threading.Lock()
@@ -314,15 +335,32 @@ class ForceEstimator:
             input_transform=transform,
             threads=threads,
             windowed=windowed,
+            shear=load_marker_shear(weights),
         )
+
+    def set_marker_reference(self, nocontact: ImageU8, raw: bool = False) -> None:
+        """Take the marker-dot pattern of this sensor from a frame without contact (240x320x3 uint8 RGB
+        crop; ``raw``: a raw sensor frame), keeping the shear gain; only for estimators with a marker
+        shear (raises :class:`DataError` otherwise)."""
+        if self.shear is None:
+            raise DataError("these weights read shear from the network, not from marker dots: no reference to set")
+        crop = self.crops([nocontact], raw)[0]
+        self.shear = MarkerShear.from_frame(crop, self.shear.gain_n_per_px3, self.shear.dot_ratio)
+
+    @staticmethod
+    def crops(frames: Sequence[ImageU8], raw: bool = False) -> list[ImageU8]:
+        """The 240x320x3 uint8 RGB crops of ``frames`` (``raw``: FEATS preprocessing first)."""
+        return [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
 
     def staged(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ImageU8]:
         """What the network is fed, as 240x320x3 uint8 RGB: the crops (``raw``: FEATS preprocessing first)
         through the input stage when there is one."""
-        crops = [feats_crop(np.asarray(f)) if raw else check_crop(np.asarray(f)) for f in frames]
-        if self.input_transform is not None:
-            crops = [self.input_transform(c) for c in crops]
-        return crops
+        return self._stage(self.crops(frames, raw))
+
+    def _stage(self, crops: list[ImageU8]) -> list[ImageU8]:
+        if self.input_transform is None:
+            return crops
+        return [self.input_transform(c) for c in crops]
 
     def network_u8(self, staged: Sequence[ImageU8]) -> npt.NDArray[np.float32]:
         """Normalised network output N x 3 x 24 x 32 for :meth:`staged` images, the way
@@ -336,8 +374,12 @@ class ForceEstimator:
         """Estimates for a batch of frames (one forward pass)."""
         if len(frames) == 0:
             return []
-        out = self.network_u8(self.staged(frames, raw))
+        crops = self.crops(frames, raw)
+        out = self.network_u8(self._stage(crops))
         g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
+        if self.shear is not None:
+            for i, crop in enumerate(crops):
+                g[i, :2] = self.shear.grids(crop, g[i, 2])
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

@@ -71,11 +71,14 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
             "2",
             "--time-limit-s",
             "0",
+            "--shear-samples",
+            "10",
             "--json",
         ]
     )
     assert rc == 0
     res = _last_json(capsys.readouterr().out)
+    assert res["marker_shear"].startswith(("fitted on 10", "not fitted"))  # two steps may not see a press yet
     assert res["steps_done"] == 2 and "fz_mae_n" in res["heldout"] and "cell_rmse_n" in res["heldout"]
     assert res["heldout_nominal"]["appearance"] == "nominal" and res["heldout_nominal"]["samples"] == 2
     cfg = json.loads((tmp_path / "sim_feats.json").read_text())
@@ -86,6 +89,7 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     more = tmp_path / "continued"
     args = ["force", "train", "--init", str(tmp_path / "sim_feats.safetensors"), "--out", str(more)]
     args += ["--samples", "4", "--steps", "1", "--batch-size", "2", "--eval-samples", "2", "--time-limit-s", "0"]
+    args += ["--shear-samples", "10"]
     args += ["--channel-weights", "0.02", "0.02", "1", "--total-weight", "1"]
     assert main([*args, "--json"]) == 0
     chained = json.loads((more / "sim_feats.json").read_text())["training"]

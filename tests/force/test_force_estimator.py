@@ -65,14 +65,10 @@ def test_shipped_weights_meet_the_target(heldout_errors: np.ndarray) -> None:
     assert float(heldout_errors.mean()) <= TARGET_FZ_MAE_N
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the cell-aligned input stage removes the marker dots, whose motion is the only trace of shear "
-    "in the image, so the sim-trained weights predict about zero shear",
-)
 def test_shipped_weights_estimate_shear(heldout_totals: tuple[np.ndarray, np.ndarray]) -> None:
     """Shear totals explain at least half of the shear's spread (mean absolute error below half the mean
-    absolute shear, which predicting zero gets)."""
+    absolute shear, which predicting zero gets): the marker-motion shear, since the network's input stage
+    hides the dots."""
     est, true = heldout_totals
     for c in (0, 1):
         assert np.abs(est[:, c] - true[:, c]).mean() <= 0.5 * np.abs(true[:, c]).mean()

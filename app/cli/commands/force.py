@@ -8,6 +8,10 @@
   and report held-out errors. ``--init`` continues from given weights (the JSON keeps the chain);
   ``--channel-weights SX SY NZ`` and ``--total-weight`` weigh the loss's channels and totals. The shipped
   ``farm_core/force/weights/sim_feats.*`` and the commands that made them are in the README.
+* ``farm force calibrate-shear --weights PATH [--samples N --seed S] --json``: fit the gain of the
+  marker-motion shear (:mod:`farm_core.force.marker_shear`) of weights whose input stage hides the marker
+  dots, on simulated presses with the simulated sensor's dot pattern as reference; store it in the weights'
+  JSON and report the held-out errors with it. ``farm force train`` ends with the same step.
 """
 
 from __future__ import annotations
@@ -38,6 +42,9 @@ DEFAULT_POSITION_CODE = 0.0
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_THREADS = 2
 EVAL_SEED = 12345
+#: simulated presses the marker-shear gain is fitted on, and their seed (neither the training's nor EVAL_SEED)
+DEFAULT_SHEAR_SAMPLES = 400
+SHEAR_SEED = 999
 
 
 def register(sub: Any) -> None:
@@ -49,6 +56,12 @@ def register(sub: Any) -> None:
     est.add_argument("--weights", default=None, help="weights (.safetensors, or FEATS .pt/.pth); default: shipped")
     est.add_argument("--norm", default=None, help="normalisation (FEATS .npy or JSON); default: next to weights")
     est.add_argument("--raw", action="store_true", help="the image is a raw sensor frame: apply the FEATS crop")
+    est.add_argument(
+        "--reference",
+        default=None,
+        help="a no-contact frame of the same sensor: its marker dots are the reference the shear is read against"
+        " (weights with a marker shear; default: the simulated sensor's pattern)",
+    )
     est.add_argument("--out", default=None, help="write a PNG of the input and the three force channels")
     est.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     est.set_defaults(handler=_estimate)
@@ -94,8 +107,19 @@ def register(sub: Any) -> None:
         default=DEFAULT_POSITION_CODE,
         help="grey levels of the highpass stage's position ramps (0: none; only with --input-stage highpass)",
     )
+    tr.add_argument(
+        "--shear-samples", type=int, default=DEFAULT_SHEAR_SAMPLES, help="presses the marker-shear gain is fitted on"
+    )
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
+
+    cs = fsub.add_parser("calibrate-shear", help="fit the marker-motion shear of sim-trained weights")
+    cs.add_argument("--weights", required=True, help="weights (.safetensors with its JSON config, updated in place)")
+    cs.add_argument("--samples", type=int, default=DEFAULT_SHEAR_SAMPLES, help="simulated presses to fit on")
+    cs.add_argument("--seed", type=int, default=SHEAR_SEED)
+    cs.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    cs.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    cs.set_defaults(handler=_calibrate_shear)
 
 
 # -- estimate -----------------------------------------------------------------------------------------
@@ -114,6 +138,8 @@ def _estimate(args: argparse.Namespace) -> int:
     image = _read_rgb(args.image)
     estimator = ForceEstimator.load(args.weights or SIM_WEIGHTS, args.norm)
     crop = feats_crop(image) if args.raw else image
+    if args.reference:
+        estimator.set_marker_reference(_read_rgb(args.reference), raw=args.raw)
     est = estimator.estimate(crop)
     result: dict[str, Any] = {
         "image": args.image,
@@ -245,6 +271,16 @@ def _train(args: argparse.Namespace) -> int:
     stored = ForceEstimator.load(path)
     metrics = evaluate(stored, ev_imgs, ev_grids)
     cfg_path = path.with_suffix(".json")
+    shear_note = "not needed: the network sees the marker dots"
+    if isinstance(swap, CellAlignedHighPass | ContactHighPass):  # the stage hides the dots: shear from them
+        try:
+            calibrate_marker_shear(path, args.shear_samples, SHEAR_SEED)
+            shear_note = f"fitted on {args.shear_samples} presses"
+            stored = ForceEstimator.load(path)
+            metrics = evaluate(stored, ev_imgs, ev_grids)
+        except DataError as err:  # e.g. a network too short-trained to see any press: no shear, still weights
+            shear_note = f"not fitted ({err}); run farm force calibrate-shear on better weights"
+            progress(f"force train: marker shear {shear_note}")
     data = json.loads(cfg_path.read_text())
     data["heldout"] = metrics | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
     data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
@@ -258,6 +294,67 @@ def _train(args: argparse.Namespace) -> int:
             "train_seconds": round(history["train_seconds"], 1),
             "heldout": metrics,
             "heldout_nominal": data["heldout_nominal"],
+            "marker_shear": shear_note,
+        },
+        args.json,
+    )
+    return 0
+
+
+# -- calibrate-shear ----------------------------------------------------------------------------------
+def calibrate_marker_shear(weights: Path, samples: int, seed: int) -> dict[str, Any]:
+    """Fit the marker-shear gain of ``weights`` on ``samples`` simulated presses (seed ``seed``) and write the
+    ``marker_shear`` entry of its JSON config; returns that entry with the fit's sample count."""
+    from farm_core.force.estimator import MARKER_SHEAR_KEY, ForceEstimator, checkpoint_config_path
+    from farm_core.force.marker_shear import MarkerShear, fit_gain
+    from sim.tactile.dataset import TactileDataGenerator
+    from sim.tactile.render import load_nocontact_rgb
+
+    if samples < 10:
+        raise ConfigurationError("--samples must be >= 10")
+    estimator = ForceEstimator.load(weights)
+    estimator.shear = None  # the network's normal grid is what the shear is read against
+    probe = MarkerShear.from_frame(load_nocontact_rgb(), 1.0)  # the simulated sensor's dot pattern
+    gen = TactileDataGenerator(seed=seed)
+    features, totals = [], []
+    progress(f"force calibrate-shear: fitting on {samples} simulated presses (seed {seed})")
+    for _ in range(samples):
+        s = gen.sample()
+        normal = estimator.estimate(s.image).grid_n[2]
+        features.append(probe.displacement_feature(s.image, normal))
+        totals.append(s.total_n[:2])
+    entry = MarkerShear(probe.reference_px, fit_gain(features, totals), probe.dot_ratio).to_dict()
+    cfg_path = checkpoint_config_path(weights)
+    data = json.loads(cfg_path.read_text())
+    data[MARKER_SHEAR_KEY] = entry | {"fit": {"samples": samples, "seed": seed, "generator": "sim.tactile.dataset"}}
+    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    return data[MARKER_SHEAR_KEY]
+
+
+def _calibrate_shear(args: argparse.Namespace) -> int:
+    from farm_core.force.estimator import ForceEstimator
+    from farm_core.force.training import evaluate
+
+    weights = Path(args.weights)
+    if weights.suffix != ".safetensors" or not weights.with_suffix(".json").is_file():
+        raise DataError(f"'{weights}' is not a .safetensors checkpoint with its JSON config next to it")
+    entry = calibrate_marker_shear(weights, args.samples, args.seed)
+    progress(f"force calibrate-shear: evaluating on {args.eval_samples} held-out samples")
+    images, grids = _draw_fn(EVAL_SEED)(args.eval_samples)
+    metrics = evaluate(ForceEstimator.load(weights), images, grids)
+    mean_abs = np.abs(grids[:, :2].sum(axis=(2, 3))).mean(axis=0)
+    cfg_path = weights.with_suffix(".json")
+    data = json.loads(cfg_path.read_text())
+    # the recorded held-out errors now include the marker shear (its other entries, e.g. fp32's, stay)
+    data["heldout"] = dict(data.get("heldout") or {}) | metrics | {"seed": EVAL_SEED}
+    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    emit(
+        {
+            "weights": str(weights),
+            "gain_n_per_px3": entry["gain_n_per_px3"],
+            "reference_dots": len(entry["reference_px"]),
+            "heldout": metrics | {"seed": EVAL_SEED},
+            "heldout_mean_abs_shear_n": [float(mean_abs[0]), float(mean_abs[1])],
         },
         args.json,
     )
