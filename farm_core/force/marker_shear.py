@@ -180,13 +180,18 @@ def _refine(points: F64, reference: F64, affine: F64, limits_px: Sequence[float]
 def _fit_similarity(src: F64, dst: F64) -> F64:
     """Least-squares scale, rotation and shift (as a 2x3 affine) taking ``src`` (n, 2) to ``dst``: how a
     remounted or re-cropped sensor's pattern moves. Four parameters stay well posed on a few dots at one
-    side of the pad, where a general affine would extrapolate."""
-    n = len(src)
-    a = np.zeros((2 * n, 4))
-    a[0::2] = np.column_stack([src[:, 0], -src[:, 1], np.ones(n), np.zeros(n)])
-    a[1::2] = np.column_stack([src[:, 1], src[:, 0], np.zeros(n), np.ones(n)])
-    (c, s, tx, ty), *_ = np.linalg.lstsq(a, dst.reshape(-1), rcond=None)
-    return np.array([[c, -s, tx], [s, c, ty]], dtype=np.float64)
+    side of the pad, where a general affine would extrapolate. Closed form: with both sets centred, the
+    scaled rotation [[c, -s], [s, c]] has c = sum(x x' + y y') / sum(x^2 + y^2) and s = sum(x y' - y x') /
+    sum(x^2 + y^2)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    den = float((a * a).sum())
+    if den <= 0.0:
+        return np.array([[1.0, 0.0, md[0] - ms[0]], [0.0, 1.0, md[1] - ms[1]]])
+    c = float((a * b).sum()) / den
+    s = float((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum()) / den
+    rot = np.array([[c, -s], [s, c]])
+    return np.column_stack([rot, md - rot @ ms])
 
 
 def register_markers(
