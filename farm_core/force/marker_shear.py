@@ -39,7 +39,7 @@ F64 = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]
 
 CROP_HW = (240, 320)
-#: the GelSight Mini's marker pitch in the 320x240 crop (px); the registration allows for +-15% of it
+#: the GelSight Mini's nominal marker pitch in the 320x240 crop (px); the lattice fit refines it per frame
 MARKER_SPACING_PX = 33.0
 #: dots smaller or larger than this (px, after a 2x2 opening) are noise or merged blobs, not markers
 MIN_DOT_AREA_PX = 12
@@ -65,7 +65,9 @@ MAX_FRICTION = 1.0
 REFIT_REACHES_PX = (3.0, 1.5, 0.75, 0.5, 0.5)
 #: of the nine pitch offsets, how many of the closest are refitted to pick the right one
 REFIT_CANDIDATES = 3
-#: a refitted pitch offset that puts this fraction of the still dots within 0.5 px is taken at once
+#: a still dot within this (px) of its registered reference dot sits on it (the score of a pitch offset)
+SETTLED_DOT_PX = 0.5
+#: a refitted pitch offset that puts this fraction of the still dots within SETTLED_DOT_PX is taken at once
 ACCEPT_STILL_FRACTION = 0.8
 #: fewer registered dots than this: no shear estimate (zero)
 MIN_DOTS = 6
@@ -200,6 +202,7 @@ def register_markers(
     spacing_px: float = MARKER_SPACING_PX,
     reference_lattice: tuple[F64, F64] | None = None,
     still: npt.NDArray[np.bool_] | None = None,
+    initial: F64 | None = None,
 ) -> Registration:
     """Map the reference dots (m, 2) onto the detected ones (n, 2).
 
@@ -207,9 +210,16 @@ def register_markers(
     only (when there are at least ``MIN_DOTS``), since a large press drags many dots the same way and a
     fit on all of them would follow. The lattices of both sets give the scale and rotation and the offset
     up to a whole pitch; the closest few of the nine offsets around it are refitted, and the one that puts
-    the most still dots within 0.5 px wins, so the sensor's own irregular dot pattern decides the pitch
-    ambiguity. ``reference_lattice``: :func:`fit_lattice` of ``reference``, when the caller keeps it."""
+    the most still dots within ``SETTLED_DOT_PX`` wins, so the sensor's own irregular dot pattern decides
+    the pitch ambiguity. ``reference_lattice``: :func:`fit_lattice` of ``reference``, when the caller
+    keeps it. ``initial``: a map to try first (the previous frame's: a sensor does not move on its mount
+    between frames); it is taken when its refit settles ``ACCEPT_STILL_FRACTION`` of the still dots."""
     fit_on = points if still is None or int(np.count_nonzero(still)) < MIN_DOTS else points[still]
+    if initial is not None:
+        affine = _refine(fit_on, reference, initial, REFIT_REACHES_PX)
+        _, d = _nearest(fit_on, _map(reference, affine))
+        if float((d < SETTLED_DOT_PX).sum()) >= ACCEPT_STILL_FRACTION * len(fit_on):
+            return _registration(points, reference, fit_on, affine, spacing_px)
     o_p, b_p = fit_lattice(points, spacing_px)
     o_r, b_r = reference_lattice if reference_lattice is not None else fit_lattice(reference, spacing_px)
     m = b_p @ np.linalg.inv(b_r)
@@ -224,14 +234,17 @@ def register_markers(
     for _, affine in sorted(candidates, key=lambda c: c[0])[:REFIT_CANDIDATES]:
         affine = _refine(fit_on, reference, affine, (MATCH_FRACTION * spacing_px, *REFIT_REACHES_PX))
         _, d = _nearest(fit_on, _map(reference, affine))
-        score = float((d < 0.5).sum()) + 1e-3 * float((d < STILL_DOT_PX).sum())
+        score = float((d < SETTLED_DOT_PX).sum()) + 1e-3 * float((d < STILL_DOT_PX).sum())
         if best is None or score > best[0]:
             best = (score, affine)
         if score >= ACCEPT_STILL_FRACTION * len(fit_on):
             break  # nearly every still dot sits on its reference dot: no other offset can beat it
     assert best is not None
-    affine = best[1]
-    _, d_still = _nearest(fit_on, _map(reference, affine))
+    return _registration(points, reference, fit_on, best[1], spacing_px)
+
+
+def _registration(points: F64, reference: F64, still: F64, affine: F64, spacing_px: float) -> Registration:
+    _, d_still = _nearest(still, _map(reference, affine))
     mapped = _map(reference, affine)
     j, d = _nearest(points, mapped)
     offset = points - mapped[j]
@@ -272,6 +285,7 @@ class MarkerShear:
         self.gain_n_per_px3 = float(gain_n_per_px3)
         self.dot_ratio = float(dot_ratio)
         self._lattice = fit_lattice(ref)
+        self._last_affine: F64 | None = None
 
     @classmethod
     def from_frame(cls, nocontact_rgb: ImageU8, gain_n_per_px3: float, dot_ratio: float = 0.85) -> MarkerShear:
@@ -306,7 +320,12 @@ class MarkerShear:
         still = g_all < AWAY_DRAG
         if int(np.count_nonzero(still)) < MIN_STILL_DOTS:
             return np.zeros(2)  # the press covers the pad: nothing left to register against
-        reg = register_markers(points, self.reference_px, reference_lattice=self._lattice, still=still)
+        reg = register_markers(
+            points, self.reference_px, reference_lattice=self._lattice, still=still, initial=self._last_affine
+        )
+        # a plain attribute: threads sharing the estimator may overwrite each other's, which only costs a
+        # full search, since any start is checked
+        self._last_affine = reg.affine
         ok = reg.matched
         if ok.sum() < MIN_DOTS or reg.still_offset_px > MAX_STILL_OFFSET_PX:
             return np.zeros(2)  # not this sensor's pattern: shear is not observable against it

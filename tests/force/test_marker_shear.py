@@ -41,9 +41,17 @@ def test_another_mounting_registers_with_still_dots(reference: np.ndarray) -> No
     for seed in range(4):
         look = randomized_appearance(default_appearance(), np.random.default_rng(seed))
         frame = GelSightRenderer(look, RenderConfig(noise_std=1.0)).render(np.zeros((240, 320), np.float32))
-        reg = register_markers(detect_markers(frame), reference)
+        points = detect_markers(frame)
+        reg = register_markers(points, reference)
         assert reg.matched.sum() >= 45
         assert float(np.median(np.linalg.norm(reg.offset_px[reg.matched], axis=1))) < 0.3
+        # the next frame starts from this map (the sensor stays on its mount) and lands on the same one
+        again = register_markers(points, reference, initial=reg.affine)
+        np.testing.assert_allclose(again.affine, reg.affine, atol=1e-6)
+        # a start one pitch off is refused by its check and the search finds the map anyway
+        wrong = reg.affine + np.array([[0.0, 0.0, 33.0], [0.0, 0.0, 0.0]])
+        recovered = register_markers(points, reference, initial=wrong)
+        np.testing.assert_allclose(recovered.affine, reg.affine, atol=1e-3)
 
 
 def test_dragged_dots_move_by_the_gel_displacement(reference: np.ndarray) -> None:
