@@ -2,11 +2,13 @@
 
 For every backend of :class:`farm_core.force.estimator.ForceEstimator` it reports the median time of the
 network alone (from the input stage's uint8 output to the normalised grids, as the estimator runs it) and
-of the whole path from a 240x320 uint8 frame to the totals (input stage, tensor
-conversion, network, un-normalisation, sums), and how far its grids are from the reference computation
-(the whole network in eager fp32; behind the cell-aligned input stage the backends run it windowed) on
-real and simulated frames (``max_rel_dev``: the largest cell deviation over the largest reference cell
-magnitude, per frame, maximised over frames). On CUDA (when present) the same is measured on the GPU.
+of the whole path from a 240x320 uint8 frame to the totals (input stage, tensor conversion, network,
+un-normalisation, the marker-dot shear when the weights have one, sums; ``ms_per_frame_marker_shear``
+times that shear alone, per frame over all the checked frames), and how far its grids are from the
+reference computation (the whole network in eager fp32; behind the cell-aligned input stage the backends
+run it windowed) on real and simulated frames (``max_rel_dev``: the largest cell deviation over the largest
+reference cell magnitude, per frame, maximised over frames). On CUDA (when present) the same is measured
+on the GPU.
 """
 
 from __future__ import annotations
@@ -98,6 +100,15 @@ def _measure(
         "setup_s": round(setup_s, 2),
         "windowed": est.net is not est.model,
     }
+    if est.shear is not None:  # part of frame -> totals: the shear channels from the marker dots
+        shear = est.shear
+
+        def all_frames() -> None:
+            for f, g in zip(frames, grids, strict=True):
+                shear.grids(f, g[2])
+
+        # over every checked frame in turn, real and simulated looks: the mean per frame
+        out["ms_per_frame_marker_shear"] = round(_time_ms(all_frames, max(1, args.iters // 5), 1) / len(frames), 3)
     if ref is not None:
         rel = [float(np.abs(g - r).max() / max(np.abs(r).max(), 1e-6)) for g, r in zip(grids, ref, strict=True)]
         tot = [float(np.abs(g.sum(axis=(1, 2)) - r.sum(axis=(1, 2))).max()) for g, r in zip(grids, ref, strict=True)]

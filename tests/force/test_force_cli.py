@@ -129,3 +129,4 @@ def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:
     assert res["ms_per_frame"] > 0 and res["fastest_within_1pct"] in ("eager", "jit", "openvino")
     whole = res["default_backend_whole_network"]
     assert whole["windowed"] is False and whole["within_1pct"] is True and whole["ms_per_frame_network"] > 0
+    assert res["cpu"]["openvino"]["ms_per_frame_marker_shear"] > 0  # the shipped weights read shear from dots
