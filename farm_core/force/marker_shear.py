@@ -54,8 +54,9 @@ CONTACT_FRACTION = 0.1
 DRAG_SIGMA_PX = 6.0
 #: dots where the expected drag is below this are taken as still: the registration is fitted on them
 AWAY_DRAG = 0.02
-#: fewer still dots than this: the press covers the pad and shear is not estimated (zero)
-MIN_STILL_DOTS = 8
+#: fewer still dots than this: the press covers most of the pad, too few dots are left to register the
+#: pattern by, and shear is not estimated (zero)
+MIN_STILL_DOTS = 12
 #: the still dots' median offset (px) above which the reference is taken not to be this sensor's pattern
 #: (its own registers to about 0.1 px; another sensor's irregularities leave about 1.5 px): zero shear
 MAX_STILL_OFFSET_PX = 0.6

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -134,3 +135,12 @@ def test_calibrate_shear_writes_the_gain(tmp_path: Path, capsys: pytest.CaptureF
     assert ForceEstimator.load(weights).shear is not None
     assert main(["force", "calibrate-shear", "--weights", str(tmp_path / "missing.pt")]) == 2
     assert "JSON config" in capsys.readouterr().err
+
+
+def test_a_press_over_most_of_the_pad_reads_no_shear(gelsight_fixtures: Path) -> None:
+    """The real cuboid press leaves too few still dots to register the pattern by: shear is not observable,
+    so it reads zero rather than the patterns' misfit; its normal force still reads."""
+    frame = np.ascontiguousarray(cv2.imread(str(gelsight_fixtures / "cuboid_10-2-284.png"))[..., ::-1])
+    est = ForceEstimator.load(SIM_WEIGHTS)
+    e = est.estimate(frame)
+    assert e.fz_n < -3.0 and e.fx_n == 0.0 and e.fy_n == 0.0
