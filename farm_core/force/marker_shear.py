@@ -245,6 +245,7 @@ def register_markers(
 
 
 def _registration(points: F64, reference: F64, still: F64, affine: F64, spacing_px: float) -> Registration:
+    """The :class:`Registration` of ``points`` under ``affine``, judged on the ``still`` dots it was fitted on."""
     _, d_still = _nearest(still, _map(reference, affine))
     mapped = _map(reference, affine)
     j, d = _nearest(points, mapped)
