@@ -224,12 +224,6 @@ def torque_magnitude_nm(wrench: npt.NDArray[np.float64]) -> float:
     return float(np.sqrt(wrench[3] * wrench[3] + wrench[4] * wrench[4] + wrench[5] * wrench[5]))
 
 
-def _summed_cross(r: npt.NDArray[np.float64], f: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """sum_i r_i x f_i (3,) of (n, 3) arrays, from the 3x3 matrix r^T f (one product instead of n crosses)."""
-    m = r.T @ f
-    return np.array([m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]])
-
-
 def _mat_from_quat(quat: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """3x3 rotation matrix of a wxyz quaternion."""
     R = np.zeros(9)
@@ -269,8 +263,7 @@ class SimWorld:
         self._pad_geom = m.geom(umi.PAD_GEOM).id
         self._gel_site = m.site(umi.GEL_SITE).id
         self._gel_cam = m.camera(umi.GEL_CAMERA).id
-        self._gripper_geoms = self._subtree_geoms(self._gripper_body)
-        self._gripper_geom_set = frozenset(np.flatnonzero(self._gripper_geoms).tolist())
+        self._gripper_geom_set = frozenset(np.flatnonzero(self._subtree_geoms(self._gripper_body)).tolist())
         self._stroke_m = cfg.model.stroke_per_finger_m
         self.true_width_map = WidthMap(
             ticks_at_zero=float(cfg.ticks_max),

@@ -34,6 +34,7 @@ import numpy.typing as npt
 
 from farm_core.errors import DataError
 from farm_core.force.network import OUTPUT_SIZE
+from farm_core.force.preprocess import CHANNEL_MEAN, half_resolution_blur
 
 F64 = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]
@@ -76,14 +77,6 @@ MIN_DOTS = 6
 MIN_NORMAL_N = 0.05
 
 
-def _blur_half(img: npt.NDArray[np.float32], sigma_px: float) -> npt.NDArray[np.float32]:
-    """Gaussian of ``sigma_px`` (full-resolution px) computed at half resolution."""
-    h, w = img.shape[:2]
-    small = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(small, (0, 0), sigma_px / 2.0, borderType=cv2.BORDER_REFLECT)
-    return np.asarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR), dtype=np.float32)
-
-
 @lru_cache(maxsize=1)
 def _pixel_coords() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Column and row of every pixel of the crop, flattened (float32)."""
@@ -97,8 +90,8 @@ def detect_markers(rgb: ImageU8, dot_ratio: float = 0.85) -> F64:
     is biased)."""
     if rgb.shape != (*CROP_HW, 3) or rgb.dtype != np.uint8:
         raise DataError(f"marker detection needs a 240x320x3 uint8 RGB crop, got {rgb.shape} {rgb.dtype}")
-    gray = np.asarray(cv2.transform(rgb.astype(np.float32), np.full((1, 3), 1.0 / 3.0, np.float32)), np.float32)
-    dark = _blur_half(gray, 24.0)
+    gray = np.asarray(cv2.transform(rgb.astype(np.float32), CHANNEL_MEAN), np.float32)
+    dark = half_resolution_blur(gray, 24.0)
     dark *= np.float32(dot_ratio)
     dark -= gray
     np.maximum(dark, 0.0, out=dark)
@@ -246,8 +239,8 @@ def register_markers(
 
 def _registration(points: F64, reference: F64, still: F64, affine: F64, spacing_px: float) -> Registration:
     """The :class:`Registration` of ``points`` under ``affine``, judged on the ``still`` dots it was fitted on."""
-    _, d_still = _nearest(still, _map(reference, affine))
     mapped = _map(reference, affine)
+    _, d_still = _nearest(still, mapped)
     j, d = _nearest(points, mapped)
     offset = points - mapped[j]
     match = np.where(d < MATCH_FRACTION * spacing_px, j, -1).astype(np.intp)

@@ -42,12 +42,9 @@ def conversion_key(model: torch.nn.Module, ov_version: str) -> str:
     here = Path(__file__).resolve().parent
     for name in _NETWORK_SOURCES:
         h.update((here / name).read_bytes())
-    for key, value in sorted(model.state_dict(keep_vars=False).items()):
+    for key, tensor in sorted([*model.named_parameters(), *model.named_buffers()], key=lambda kv: kv[0]):
         h.update(key.encode())
-        h.update(value.detach().to("cpu").contiguous().numpy().tobytes())
-    for key, buf in sorted(model.named_buffers()):
-        h.update(key.encode())
-        h.update(buf.detach().to("cpu").contiguous().numpy().tobytes())
+        h.update(tensor.detach().to("cpu").contiguous().numpy().tobytes())
     return h.hexdigest()
 
 

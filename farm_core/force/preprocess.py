@@ -97,7 +97,16 @@ class BackgroundSwap:
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-_CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, np.float32)
+#: cv2.transform matrix of the mean of the three colour channels (grey level)
+CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, np.float32)
+
+
+def half_resolution_blur(img: npt.NDArray[np.float32], sigma_px: float) -> npt.NDArray[np.float32]:
+    """A Gaussian of ``sigma_px`` (full-resolution px) of a 240x320 float32 image (any channels), computed
+    at 160x120 and resized back: the wide low-passes of the input stages and the marker detection."""
+    small = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma_px / 2.0, borderType=cv2.BORDER_REFLECT)
+    return np.asarray(cv2.resize(small, CROP_WH, interpolation=cv2.INTER_LINEAR), dtype=np.float32)
 
 
 class ContactHighPass:
@@ -149,11 +158,6 @@ class ContactHighPass:
             "position_code": self.position_code,
         }
 
-    def _blur(self, img: npt.NDArray[np.float32], sigma: float) -> npt.NDArray[np.float32]:
-        small = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
-        small = cv2.GaussianBlur(small, (0, 0), sigma / 2.0, borderType=cv2.BORDER_REFLECT)
-        return np.asarray(cv2.resize(small, CROP_WH, interpolation=cv2.INTER_LINEAR), dtype=np.float32)
-
     def __call__(self, frame: ImageU8) -> ImageU8:
         """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches)."""
         gel = self.signal(frame)
@@ -169,21 +173,21 @@ class ContactHighPass:
         # products and quotients), without numpy's slow broadcasting over 3 channels (this runs on every
         # frame in front of the estimator)
         f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
-        gray = np.asarray(cv2.transform(f, _CHANNEL_MEAN), dtype=np.float32)
-        threshold = self._blur(gray, 24.0)
+        gray = np.asarray(cv2.transform(f, CHANNEL_MEAN), dtype=np.float32)
+        threshold = half_resolution_blur(gray, 24.0)
         threshold *= self.dot_ratio
         dots = cv2.dilate(cv2.compare(gray, threshold, cv2.CMP_LT), self._kernel)  # 255 on marker dots
         keep_u8 = cv2.bitwise_not(dots)
         keep = keep_u8.astype(np.float32)
         keep *= 1.0 / 255.0
-        weight = self._blur(keep, 6.0)
+        weight = half_resolution_blur(keep, 6.0)
         np.maximum(weight, 1e-3, out=weight)
         masked = np.asarray(cv2.multiply(f, cv2.merge((keep, keep, keep))), dtype=np.float32)
-        gel = self._blur(masked, 6.0)
+        gel = half_resolution_blur(masked, 6.0)
         # dots filled from their surroundings (normalised convolution)
         gel = np.asarray(cv2.divide(gel, cv2.merge((weight, weight, weight))), dtype=np.float32)
         cv2.copyTo(f, keep_u8, gel)  # off the dots, the frame itself
-        gel = np.asarray(cv2.subtract(gel, self._blur(gel, self.sigma_px)), dtype=np.float32)
+        gel = np.asarray(cv2.subtract(gel, half_resolution_blur(gel, self.sigma_px)), dtype=np.float32)
         return gel
 
 

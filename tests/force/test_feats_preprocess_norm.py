@@ -13,7 +13,7 @@ import torch
 
 from farm_core.errors import DataError
 from farm_core.force.normalization import ForceNormalization, load_normalization
-from farm_core.force.preprocess import check_crop, feats_crop, to_input_tensor
+from farm_core.force.preprocess import check_crop, feats_crop, half_resolution_blur, to_input_tensor
 
 
 def test_feats_crop_geometry() -> None:
@@ -120,7 +120,7 @@ def test_contact_highpass_flattens_the_gel_and_keeps_contact(gelsight_fixtures: 
 
 def _highpass_reference(hp: object, frame: np.ndarray) -> np.ndarray:
     """The contact high-pass written plainly in numpy (the formula of ContactHighPass's docstring)."""
-    blur = hp._blur  # type: ignore[attr-defined]
+    blur = half_resolution_blur
     f = frame.astype(np.float32)
     gray = f.mean(axis=2)
     dots = cv2.dilate((gray < hp.dot_ratio * blur(gray, 24.0)).astype(np.uint8), hp._kernel)  # type: ignore[attr-defined]

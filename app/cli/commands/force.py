@@ -267,20 +267,18 @@ def _train(args: argparse.Namespace) -> int:
         extra={"training": history, "data": {"generator": "sim.tactile.dataset", "seed": args.seed}},
         input_transform=swap,
     )
-    # the stored (fp16) weights are what ships: evaluate those
-    stored = ForceEstimator.load(path)
-    metrics = evaluate(stored, ev_imgs, ev_grids)
     cfg_path = path.with_suffix(".json")
     shear_note = "not needed: the network sees the marker dots"
     if isinstance(swap, CellAlignedHighPass | ContactHighPass):  # the stage hides the dots: shear from them
         try:
             calibrate_marker_shear(path, args.shear_samples, SHEAR_SEED)
             shear_note = f"fitted on {args.shear_samples} presses"
-            stored = ForceEstimator.load(path)
-            metrics = evaluate(stored, ev_imgs, ev_grids)
         except DataError as err:  # e.g. a network too short-trained to see any press: no shear, still weights
             shear_note = f"not fitted ({err}); run farm force calibrate-shear on better weights"
             progress(f"force train: marker shear {shear_note}")
+    # the stored (fp16) weights, with their marker shear, are what ships: evaluate those
+    stored = ForceEstimator.load(path)
+    metrics = evaluate(stored, ev_imgs, ev_grids)
     data = json.loads(cfg_path.read_text())
     data["heldout"] = metrics | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
     data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
