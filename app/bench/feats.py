@@ -9,6 +9,11 @@ reference computation (the whole network in eager fp32; behind the cell-aligned 
 run it windowed) on real and simulated frames (``max_rel_dev``: the largest cell deviation over the largest
 reference cell magnitude, per frame, maximised over frames). On CUDA (when present) the same is measured
 on the GPU.
+
+The target was set on another machine, against its timings of the whole network in PyTorch (eager fp32
+about 23 ms, channels_last about 14.5 ms): ``issue_reference`` times those same two computations here, in
+this run, and ``machine_factor`` (channels_last here over 14.5 ms) says how much slower this machine is, so
+``ms_per_frame`` can be read against ``target_ms`` and against ``target_ms_at_machine_factor``.
 """
 
 from __future__ import annotations
@@ -27,6 +32,9 @@ from farm_core.force.estimator import BACKENDS, DEFAULT_BACKEND, SIM_WEIGHTS, Fo
 from farm_core.force.preprocess import feats_crop
 
 TOLERANCE = 0.01  # outputs must stay within 1% of the eager fp32 reference
+TARGET_MS = 10.0
+#: the issue's timings of the whole network in PyTorch on the machine the target was set on (batch 1, 2 threads)
+ISSUE_REFERENCE_MS = {"eager": 23.0, "channels_last": 14.5}
 FIXTURE_NAMES = ("cuboid_10-2-284.png", "nocontact_rgb.png")
 
 
@@ -118,6 +126,23 @@ def _measure(
     return out, grids
 
 
+def _issue_reference(args: argparse.Namespace, frame: np.ndarray) -> dict[str, Any]:
+    """The issue's reference computations timed here: the whole network (not windowed) in PyTorch, eager
+    fp32 and channels_last, from the staged uint8 image to the normalised grids."""
+    timed: dict[str, float] = {}
+    for backend in ISSUE_REFERENCE_MS:
+        est = ForceEstimator.load(args.weights, backend=backend, threads=args.threads, windowed=False)
+        staged = est.staged([frame])
+        timed[backend] = round(_time_ms(lambda e=est, s=staged: e.network_u8(s), args.iters, args.warmup), 3)
+    factor = timed["channels_last"] / ISSUE_REFERENCE_MS["channels_last"]
+    return {
+        "ms_here": timed,
+        "ms_in_issue": dict(ISSUE_REFERENCE_MS),
+        "machine_factor": round(factor, 3),
+        "target_ms_at_machine_factor": round(TARGET_MS * factor, 2),
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     frames = _frames(args.fixtures)
@@ -146,8 +171,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "fastest_within_1pct": best,
         "ms_per_frame": cpu[best]["ms_per_frame_network"] if best else None,
         "ms_per_frame_frame_to_totals": cpu[best]["ms_per_frame_frame_to_totals"] if best else None,
-        "target_ms": 10.0,
+        "target_ms": TARGET_MS,
         "default_backend_whole_network": whole,
+        "issue_reference": _issue_reference(args, frames[0]),
     }
     if torch.cuda.is_available():
         cuda: dict[str, Any] = {}

@@ -130,3 +130,8 @@ def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:
     whole = res["default_backend_whole_network"]
     assert whole["windowed"] is False and whole["within_1pct"] is True and whole["ms_per_frame_network"] > 0
     assert res["cpu"]["openvino"]["ms_per_frame_marker_shear"] > 0  # the shipped weights read shear from dots
+    # the issue's reference computations, timed in the same run, give this machine's speed against the target's
+    ref = res["issue_reference"]
+    assert set(ref["ms_here"]) == set(ref["ms_in_issue"]) == {"eager", "channels_last"}
+    assert ref["machine_factor"] == pytest.approx(ref["ms_here"]["channels_last"] / 14.5, rel=1e-2)
+    assert ref["target_ms_at_machine_factor"] == pytest.approx(10.0 * ref["machine_factor"], rel=1e-2)
