@@ -216,6 +216,9 @@ class LiveView:
         self._last_grid: npt.NDArray[np.float64] | None = None
         # FEATS
         self._pipeline: Any = force_pipeline
+        self._pipeline_given = force_pipeline is not None
+        #: pipelines for tactile sensors with their own marker reference, by the reference's digest
+        self._sensor_pipelines: dict[str, Any] = {}
         self._pipeline_lock = threading.Lock()
         self._loader: threading.Thread | None = None
         self._feats_cond = threading.Condition()
@@ -606,12 +609,37 @@ class LiveView:
                     return
             self._stop.wait(self.config.weights_poll_s)
 
-    def force_of(self, frame: TactileFrame) -> tuple[npt.NDArray[np.float64] | None, float | None, str]:
-        """Force grid (3x24x32, N per cell, normal negative when pressing), total normal force (N) and the
-        source (``feats`` | ``ground truth`` | ``none``) for one tactile frame (runs FEATS on the caller's
-        thread when it is loaded)."""
+    def _pipeline_for(self, rig: Rig | None) -> Any:
+        """The FEATS pipeline for ``rig``'s tactile sensor (None while FEATS loads): the loaded one, or, for
+        a sensor with its own marker reference, the shared estimator registered to that pattern (built on
+        first use, on the caller's thread: the FEATS thread)."""
         with self._pipeline_lock:
             pipe = self._pipeline
+        reference = getattr(rig.tactile, "marker_reference", None) if rig is not None else None
+        if pipe is None or reference is None or self._pipeline_given:
+            return pipe
+        if getattr(pipe.estimator, "marker_reference_digest", None) == reference.digest:
+            return pipe
+        with self._pipeline_lock:
+            own = self._sensor_pipelines.get(reference.digest)
+        if own is None:
+            from farm_core.force.estimator import shared_estimator
+            from farm_core.force.pipeline import TactileForcePipeline
+
+            own = TactileForcePipeline(
+                shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
+            )
+            with self._pipeline_lock:
+                self._sensor_pipelines[reference.digest] = own
+        return own
+
+    def force_of(
+        self, frame: TactileFrame, rig: Rig | None = None
+    ) -> tuple[npt.NDArray[np.float64] | None, float | None, str]:
+        """Force grid (3x24x32, N per cell, normal negative when pressing), total normal force (N) and the
+        source (``feats`` | ``ground truth`` | ``none``) for one tactile frame of ``rig`` (runs FEATS on the
+        caller's thread when it is loaded, registered to the rig's tactile marker reference if it has one)."""
+        pipe = self._pipeline_for(rig)
         if pipe is not None and frame.image is not None:
             tf = pipe(frame)
             return np.asarray(tf.estimate.grid_n, dtype=np.float64), float(tf.normal_force_n), "feats"
@@ -653,7 +681,7 @@ class LiveView:
                 continue
             rig, frame = job
             try:
-                grid, fz, source = self.force_of(frame)
+                grid, fz, source = self.force_of(frame, rig)
                 self._apply_force(rig, frame, grid, fz, source)
             except Exception:
                 log.exception("live view FEATS update failed")

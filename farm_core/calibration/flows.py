@@ -14,6 +14,9 @@ Flows:
   (ArUco markers 0 and 1) -> :class:`WidthMap` (:mod:`farm_core.calibration.width_fit`).
 - ``hand-eye``: the person moves the arm through varied poses; each capture pairs the arm's EE pose with
   the OptiTrack body pose -> tracker frame in the robot base (:mod:`farm_core.calibration.hand_eye`).
+- ``tactile-reference``: the tactile sensor with nothing touching; one capture combines a second of frames
+  into the sensor's marker-dot reference (``tactile_reference.png``, which a GelSight Mini's
+  ``marker_reference`` setting loads) for the estimator's marker shear (:mod:`farm_core.force.marker_reference`).
 """
 
 from __future__ import annotations
@@ -38,13 +41,19 @@ from farm_core.calibration.aruco_width import (
 )
 from farm_core.calibration.hand_eye import HandEyeConfig, HandEyeResult, calibrate_hand_eye
 from farm_core.calibration.width_fit import SweepConfig, WidthFitConfig, fit_width_map, sweep_goals
-from farm_core.devices.interfaces import Arm, Camera, Gripper, PoseTracker
+from farm_core.devices.interfaces import Arm, Camera, Gripper, PoseTracker, TactileSensor
 from farm_core.errors import CalibrationError, ConfigurationError
 
 log = logging.getLogger(__name__)
 
 FlowState = Literal["created", "running", "ready", "finished", "cancelled"]
-CALIBRATION_FILES = {"width": "width.json", "hand-eye": "hand_eye.json"}
+CALIBRATION_FILES = {
+    "width": "width.json",
+    "hand-eye": "hand_eye.json",
+    "tactile-reference": "tactile_reference.json",
+}
+#: the image a tactile-reference calibration writes next to its record
+TACTILE_REFERENCE_PNG = "tactile_reference.png"
 
 
 @dataclass(frozen=True)
@@ -321,6 +330,62 @@ class HandEyeCalibrationFlow(CalibrationFlow):
         return self.result.to_json()
 
 
+class TactileReferenceFlow(CalibrationFlow):
+    """One capture: ``frames`` new frames of the tactile sensor without contact, median-combined and checked
+    (:func:`farm_core.force.marker_reference.reference_from_frames`); finishing saves the PNG (and a
+    timestamped copy) and gives it to the sensor when it takes one (``set_marker_reference``)."""
+
+    kind = "tactile-reference"
+
+    def __init__(
+        self, sensor: TactileSensor, calibration_dir: str | Path, frames: int | None = None, timeout_s: float = 1.0
+    ) -> None:
+        from farm_core.force.marker_reference import REFERENCE_FRAMES
+
+        super().__init__(calibration_dir, 1)
+        self.sensor = sensor
+        self.frames = int(frames if frames is not None else REFERENCE_FRAMES)
+        if self.frames < 1:
+            raise ConfigurationError(f"a tactile reference needs at least 1 frame, got {self.frames}")
+        self.timeout_s = timeout_s
+        self.reference: Any = None
+
+    def _instruction(self) -> str:
+        seconds = self.frames / max(self.sensor.rate_hz, 1e-6)
+        return (
+            f"Lift everything off the gel of '{self.sensor.name}' (nothing may touch it), then capture: {self.frames} "
+            f"frames (about {seconds:.1f} s) make this sensor's marker reference."
+        )
+
+    def _on_start(self) -> None:
+        self.sensor.read(timeout_s=self.timeout_s)
+
+    def _capture(self) -> dict[str, Any]:
+        from farm_core.force.marker_reference import reference_from_frames
+
+        images = []
+        for _ in range(self.frames):
+            frame = self.sensor.read(timeout_s=self.timeout_s)
+            if frame.image is None:
+                raise CalibrationError(f"tactile sensor '{self.sensor.name}' delivers frames without an image")
+            images.append(frame.image)
+        self.reference, check = reference_from_frames(images)
+        return {"frames": len(images), **check.to_json()}
+
+    def _solve(self) -> dict[str, Any]:
+        from farm_core.force.marker_reference import save_marker_reference
+
+        if self.reference is None:
+            raise CalibrationError("tactile reference: nothing captured yet")
+        path = save_marker_reference(self.reference, self.calibration_dir / TACTILE_REFERENCE_PNG)
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+        save_marker_reference(self.reference, self.calibration_dir / f"{path.stem}-{stamp}.png")
+        setter = getattr(self.sensor, "set_marker_reference", None)
+        if callable(setter):
+            setter(self.reference)
+        return {"image": str(path), "digest": self.reference.digest, "sensor": self.sensor.name, **self.samples[-1]}
+
+
 def camera_intrinsics(camera: Camera) -> CameraIntrinsics:
     """The camera's pinhole intrinsics, from its ``intrinsics()`` ((fx, fy, cx, cy) or with distortion)."""
     get = getattr(camera, "intrinsics", None)
@@ -345,13 +410,15 @@ def make_flow(
     offset_m: float = 0.0,
     aruco: ArucoWidthConfig | None = None,
     n_poses: int = 10,
+    frames: int | None = None,
 ) -> CalibrationFlow:
-    """A flow of ``kind`` (``width`` or ``hand-eye``) on a rig whose needed devices are connected.
+    """A flow of ``kind`` (``width``, ``hand-eye`` or ``tactile-reference``) on a rig whose needed devices
+    are connected (``tactile-reference``: ``rig.tactile``, ``frames`` of it).
 
     ``width`` needs ``rig.gripper`` and ``rig.camera`` (ArUco markers of ``marker_size_m``, centre distance
     ``offset_m`` with the fingers closed, or a whole ``aruco`` config); ``hand-eye`` needs ``rig.arm`` and ``rig.pose``.
     """
-    needs = {"width": ("gripper", "camera"), "hand-eye": ("arm", "pose")}
+    needs = {"width": ("gripper", "camera"), "hand-eye": ("arm", "pose"), "tactile-reference": ("tactile",)}
     if kind not in needs:
         raise ConfigurationError(f"unknown calibration '{kind}' (known: {', '.join(needs)})")
     missing = [k for k in needs[kind] if getattr(rig, k, None) is None]
@@ -365,4 +432,6 @@ def make_flow(
             open_ticks=wm.ticks(wm.max_width_m), closed_ticks=wm.ticks(wm.min_width_m), steps=steps, settle_s=settle_s
         )
         return WidthCalibrationFlow(gripper, aruco_width_source(camera, config), calibration_dir, sweep=sweep)
+    if kind == "tactile-reference":
+        return TactileReferenceFlow(rig.tactile, calibration_dir, frames=frames)
     return HandEyeCalibrationFlow(rig.arm, rig.pose, calibration_dir, n_poses=n_poses)

@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from farm_core.clock import Clock
 from farm_core.devices.interfaces import TactileSensor
 from farm_core.devices.samples import TactileFrame
-from farm_core.errors import ConfigurationError, DeviceError
+from farm_core.errors import ConfigurationError, DataError, DeviceError
+from farm_core.force.marker_reference import MarkerReference, load_marker_reference
 from farm_core.force.preprocess import CROP_WH, feats_crop
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,8 @@ class GelSightSettings(BaseModel):
     sequence pattern; when empty the sensor is found by ``name_contains`` in ``by_id_dir``.
     ``raw``: frames are raw sensor frames and get the FEATS crop (False: they already are 320x240 crops).
     ``loop``: restart a file source at its end. ``capture_width``/``capture_height``: ask the camera for
-    this resolution.
+    this resolution. ``marker_reference``: this sensor's no-contact frame (PNG, written by
+    ``farm calibrate tactile-reference``), which the force estimator's marker shear registers the dots to.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -53,6 +55,7 @@ class GelSightSettings(BaseModel):
     capture_width: int | None = Field(None, gt=0)
     capture_height: int | None = Field(None, gt=0)
     open_timeout_s: float = Field(3.0, gt=0)
+    marker_reference: str | None = None
 
 
 def find_gelsight_device(name_contains: str = "GelSight", by_id_dir: str | Path = BY_ID_DIR) -> str:
@@ -102,6 +105,12 @@ class GelSightMini(TactileSensor):
         self._is_file = False
         self._seq = 0
         self.error: str | None = None
+        self._marker_reference: MarkerReference | None = None
+        if self.settings.marker_reference:
+            try:
+                self._marker_reference = load_marker_reference(self.settings.marker_reference)
+            except DataError as err:
+                raise ConfigurationError(f"devices.tactile ({name}): {err}") from err
 
     @classmethod
     def from_settings(cls, name: str, settings: dict[str, Any]) -> GelSightMini:
@@ -116,6 +125,14 @@ class GelSightMini(TactileSensor):
     @property
     def rate_hz(self) -> float:
         return self.settings.rate_hz
+
+    @property
+    def marker_reference(self) -> MarkerReference | None:
+        return self._marker_reference
+
+    def set_marker_reference(self, reference: MarkerReference | None) -> None:
+        """Use ``reference`` (e.g. just calibrated) from now on; None: the estimator's shipped one."""
+        self._marker_reference = reference
 
     @property
     def source(self) -> str | None:

@@ -6,11 +6,15 @@ All poses are in SI units; ``T_a_b`` is the 4x4 pose of frame b in frame a.
 from __future__ import annotations
 
 from abc import abstractmethod
+from typing import TYPE_CHECKING
 
 from farm_core.calibration.width_map import WidthMap
 from farm_core.clock import Clock
 from farm_core.devices.base import Device
 from farm_core.devices.samples import ArmState, CameraFrame, FloatArray, GripperState, PoseSample, TactileFrame
+
+if TYPE_CHECKING:
+    from farm_core.force.marker_reference import MarkerReference
 
 
 class Camera(Device[CameraFrame]):
@@ -38,6 +42,12 @@ class TactileSensor(Device[TactileFrame]):
     @abstractmethod
     def rate_hz(self) -> float:
         """Nominal frame rate."""
+
+    @property
+    def marker_reference(self) -> MarkerReference | None:
+        """This sensor's own no-contact marker pattern for the marker shear, when it has one (None: the
+        estimator's shipped reference, which is the simulated sensor's)."""
+        return None
 
 
 class PoseTracker(Device[PoseSample]):

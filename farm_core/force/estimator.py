@@ -23,6 +23,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
+from farm_core.force.marker_reference import MarkerReference
 from farm_core.force.marker_shear import MarkerShear
 from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
@@ -252,6 +253,8 @@ class ForceEstimator:
         self.normalization = normalization
         self.input_transform = input_transform
         self.shear = shear
+        #: the digest of the sensor reference the marker shear registers to (None: the shipped one)
+        self.marker_reference_digest: str | None = None
         self.threads = threads
         self._runner: Any = None
         self._runner_lock = threading.Lock()
@@ -346,6 +349,7 @@ class ForceEstimator:
             raise DataError("these weights read shear from the network, not from marker dots: no reference to set")
         crop = self.crops([nocontact], raw)[0]
         self.shear = MarkerShear.from_frame(crop, self.shear.gain_n_per_px3, self.shear.dot_ratio)
+        self.marker_reference_digest = MarkerReference.of(crop).digest
 
     @staticmethod
     def crops(frames: Sequence[ImageU8], raw: bool = False) -> list[ImageU8]:
@@ -388,7 +392,7 @@ class ForceEstimator:
         return self.estimate_batch([frame], raw=raw)[0]
 
 
-_SHARED: dict[tuple[str, float, str | None, str, int | None], ForceEstimator] = {}
+_SHARED: dict[tuple[str, float, str | None, str, int | None, str | None], ForceEstimator] = {}
 _SHARED_LOCK = threading.Lock()
 
 
@@ -397,9 +401,12 @@ def shared_estimator(
     norm: str | Path | None = None,
     backend: str = DEFAULT_BACKEND,
     threads: int | None = None,
+    marker_reference: MarkerReference | None = None,
 ) -> ForceEstimator:
     """The process's one CPU estimator for these weights (and their modification time), normalisation,
-    backend and threads, loaded and warmed up on first use.
+    backend, threads and sensor, loaded and warmed up on first use. ``marker_reference``: the sensor's own
+    no-contact pattern (:attr:`~farm_core.devices.interfaces.TactileSensor.marker_reference`), which the
+    marker shear then registers to (ignored by weights that read shear from the network).
 
     The recorder (a new pipeline per episode), the live view and the controller share it, so the backend
     is built once per process rather than at every episode start (OpenVINO's conversion takes about two
@@ -408,10 +415,13 @@ def shared_estimator(
     """
     p = Path(weights).resolve()
     mtime = p.stat().st_mtime if p.is_file() else -1.0
-    key = (str(p), mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads)
+    digest = marker_reference.digest if marker_reference is not None else None
+    key = (str(p), mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads, digest)
     with _SHARED_LOCK:
         est = _SHARED.get(key)
         if est is None:
-            est = ForceEstimator.load(p, norm, backend=backend, threads=threads).warm_up()
-            _SHARED[key] = est
+            est = ForceEstimator.load(p, norm, backend=backend, threads=threads)
+            if marker_reference is not None and est.shear is not None:
+                est.set_marker_reference(marker_reference.image)
+            _SHARED[key] = est.warm_up()
         return est

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import DataError
-from farm_core.force.estimator import ForceEstimate, ForceEstimator, shared_estimator
+from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimate, ForceEstimator, shared_estimator
 from farm_core.force.force_image import ForceImageConfig, force_image
 
 
@@ -53,6 +55,16 @@ class TactileForcePipeline:
         self.estimator = estimator or shared_estimator()
         self.image_config = image_config or ForceImageConfig()
         self.raw = raw
+
+    @classmethod
+    def for_sensor(
+        cls, sensor: Any, weights: str | Path = SIM_WEIGHTS, threads: int | None = None, raw: bool = False
+    ) -> TactileForcePipeline:
+        """The pipeline for the frames of ``sensor`` (a :class:`~farm_core.devices.interfaces.TactileSensor`,
+        or None): the process's shared estimator for ``weights``, registering the marker shear to the
+        sensor's own no-contact pattern when the rig gives it one (``marker_reference``)."""
+        reference = getattr(sensor, "marker_reference", None)
+        return cls(shared_estimator(weights, threads=threads, marker_reference=reference), raw=raw)
 
     def __call__(self, frame: TactileFrame) -> TactileForce:
         return self.process_batch([frame])[0]

@@ -1,9 +1,11 @@
-"""``farm calibrate width|hand-eye``: the guided calibration flows on a rig, from the terminal.
+"""``farm calibrate width|hand-eye|tactile-reference``: the guided calibration flows on a rig, from the terminal.
 
 ``width``: a slow closing sweep of the gripper with the wrist camera measuring the gap between ArUco
 markers 0 and 1 (automatic once started; ``--yes`` skips the confirmation). ``hand-eye``: the person moves
 the arm to ``--poses`` rest poses and presses Enter at each (``--auto`` captures every ``--interval``
-seconds instead). Instructions go to standard error; the result is saved under ``--calibration-dir``
+seconds instead). ``tactile-reference``: a second of the tactile sensor with nothing touching becomes its
+marker-dot reference (``tactile_reference.png``; put its path in the rig file as the GelSight Mini's
+``marker_reference``). Instructions go to standard error; the result is saved under ``--calibration-dir``
 (default ``$FARM_DATA_DIR/calibration``) and printed (one JSON object with ``--json``).
 """
 
@@ -27,7 +29,7 @@ def default_calibration_dir() -> Path:
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("calibrate", help="guided calibrations: gripper width map, hand-eye")
+    p = sub.add_parser("calibrate", help="guided calibrations: gripper width map, hand-eye, tactile reference")
     csub = p.add_subparsers(dest="calibration", required=True, metavar="CALIBRATION")
 
     w = csub.add_parser("width", help="width<->motor fit from a slow closing sweep (ArUco markers 0 and 1)")
@@ -45,6 +47,14 @@ def register(sub: Any) -> None:
     h.add_argument("--auto", action="store_true", help="capture every --interval seconds instead of on Enter")
     h.add_argument("--interval", type=float, default=5.0)
     h.set_defaults(handler=run_hand_eye)
+
+    t = csub.add_parser(
+        "tactile-reference", help="the tactile sensor's marker-dot pattern without contact (for the marker shear)"
+    )
+    _common(t)
+    t.add_argument("--frames", type=int, default=None, help="frames median-combined (default: one second)")
+    t.add_argument("--yes", action="store_true", help="capture at once instead of waiting for Enter")
+    t.set_defaults(handler=run_tactile_reference)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -133,5 +143,30 @@ def run_hand_eye(args: argparse.Namespace) -> int:
         result = _drive(flow, wait)
     if world is not None:
         world.close()
+    emit(result, args.json)
+    return 0
+
+
+def run_tactile_reference(args: argparse.Namespace) -> int:
+    rig = build_rig(args.rig)
+    _need(rig, "tactile")
+    assert rig.tactile is not None
+    out_dir = args.calibration_dir or default_calibration_dir()
+    world = _sim_world(rig)
+
+    def wait() -> None:
+        if not args.yes:
+            progress("  press Enter to capture")
+            sys.stdin.readline()
+
+    try:
+        with rig.tactile:
+            flow = make_flow("tactile-reference", rig, out_dir, frames=args.frames)
+            result = _drive(flow, wait)
+    finally:
+        if world is not None:
+            world.close()
+    result["rig_setting"] = f'marker_reference = "{result["result"]["image"]}"'
+    progress(f"add to the rig file under [devices.tactile]: {result['rig_setting']}")
     emit(result, args.json)
     return 0

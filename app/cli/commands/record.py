@@ -134,7 +134,7 @@ def derived_streams(rig: Rig, no_force: bool, no_width: bool, missing: list[str]
     out: list[DerivedStream] = []
     if not no_force:
         try:
-            out.append(feats_force_stream())
+            out.append(feats_force_stream(sensor=rig.tactile))
         except FarmError as err:
             missing.append(f"force: {err}")
     if not no_width and rig.camera is not None:
