@@ -217,7 +217,8 @@ class LiveView:
         # FEATS
         self._pipeline: Any = force_pipeline
         self._pipeline_given = force_pipeline is not None
-        #: pipelines for tactile sensors with their own marker reference, by the reference's digest
+        #: pipelines for tactile sensors with their own marker reference, by the reference's digest (a
+        #: pipeline that failed to build: the loaded one, which reads shear against the shipped pattern)
         self._sensor_pipelines: dict[str, Any] = {}
         self._pipeline_lock = threading.Lock()
         self._loader: threading.Thread | None = None
@@ -611,24 +612,32 @@ class LiveView:
 
     def _pipeline_for(self, rig: Rig | None) -> Any:
         """The FEATS pipeline for ``rig``'s tactile sensor (None while FEATS loads): the loaded one, or, for
-        a sensor with its own marker reference, the shared estimator registered to that pattern (built on
-        first use, on the caller's thread: the FEATS thread)."""
+        a sensor with its own marker reference and weights with a marker shear, the shared estimator
+        registered to that pattern. That one is built on first use on the caller's thread (the FEATS thread:
+        seconds, while newer frames replace the waiting one); if it fails, the loaded pipeline is used and
+        ``force_source`` says so."""
         with self._pipeline_lock:
             pipe = self._pipeline
         reference = getattr(rig.tactile, "marker_reference", None) if rig is not None else None
-        if pipe is None or reference is None or self._pipeline_given:
+        if pipe is None or reference is None or self._pipeline_given or pipe.estimator.shear is None:
             return pipe
-        if getattr(pipe.estimator, "marker_reference_digest", None) == reference.digest:
+        if pipe.estimator.marker_reference_digest == reference.digest:
             return pipe
         with self._pipeline_lock:
             own = self._sensor_pipelines.get(reference.digest)
-        if own is None:
+        if own is None:  # only the FEATS thread builds, so no two builds race
             from farm_core.force.estimator import shared_estimator
             from farm_core.force.pipeline import TactileForcePipeline
 
-            own = TactileForcePipeline(
-                shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
-            )
+            try:
+                est = shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
+                own = TactileForcePipeline(est)
+            except Exception as err:  # the shipped pattern's shear beats no force at all
+                log.warning("live view: FEATS with the sensor's marker reference failed (%s): shipped one used", err)
+                own = pipe
+                self.force_source = ForceSource(
+                    "feats", f"FEATS estimate ({self._weights.name}; the sensor's marker reference failed: {err})"
+                )
             with self._pipeline_lock:
                 self._sensor_pipelines[reference.digest] = own
         return own
@@ -668,7 +677,7 @@ class LiveView:
                     self._feats_thread = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
                     self._feats_thread.start()
             return
-        grid, fz, source = self.force_of(frame)
+        grid, fz, source = self.force_of(frame, rig)
         self._apply_force(rig, frame, grid, fz, source)
 
     def _feats_loop(self) -> None:

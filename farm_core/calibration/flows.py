@@ -93,7 +93,7 @@ class CalibrationRecord:
 
 
 def calibration_path(kind: str, calibration_dir: str | Path) -> Path:
-    """``<calibration_dir>/<file>`` for a flow kind (``width`` or ``hand-eye``)."""
+    """``<calibration_dir>/<file>`` for a flow kind (a key of :data:`CALIBRATION_FILES`)."""
     if kind not in CALIBRATION_FILES:
         raise ConfigurationError(f"unknown calibration '{kind}' (known: {', '.join(CALIBRATION_FILES)})")
     return Path(calibration_dir) / CALIBRATION_FILES[kind]
@@ -331,20 +331,22 @@ class HandEyeCalibrationFlow(CalibrationFlow):
 
 
 class TactileReferenceFlow(CalibrationFlow):
-    """One capture: ``frames`` new frames of the tactile sensor without contact, median-combined and checked
-    (:func:`farm_core.force.marker_reference.reference_from_frames`); finishing saves the PNG (and a
-    timestamped copy) and gives it to the sensor when it takes one (``set_marker_reference``)."""
+    """One capture: ``frames`` new frames (default: :data:`~farm_core.force.marker_reference.REFERENCE_SECONDS`
+    of the sensor) without contact, median-combined and checked
+    (:func:`farm_core.force.marker_reference.reference_from_frames`); finishing saves a timestamped copy and
+    then the PNG the rig points to, and gives it to the sensor when it takes one (``set_marker_reference``).
+    A failed capture raises and leaves the flow at the same step."""
 
     kind = "tactile-reference"
 
     def __init__(
         self, sensor: TactileSensor, calibration_dir: str | Path, frames: int | None = None, timeout_s: float = 1.0
     ) -> None:
-        from farm_core.force.marker_reference import REFERENCE_FRAMES
+        from farm_core.force.marker_reference import REFERENCE_SECONDS
 
         super().__init__(calibration_dir, 1)
         self.sensor = sensor
-        self.frames = int(frames if frames is not None else REFERENCE_FRAMES)
+        self.frames = int(frames if frames is not None else max(1, round(REFERENCE_SECONDS * sensor.rate_hz)))
         if self.frames < 1:
             raise ConfigurationError(f"a tactile reference needs at least 1 frame, got {self.frames}")
         self.timeout_s = timeout_s
@@ -377,9 +379,11 @@ class TactileReferenceFlow(CalibrationFlow):
 
         if self.reference is None:
             raise CalibrationError("tactile reference: nothing captured yet")
-        path = save_marker_reference(self.reference, self.calibration_dir / TACTILE_REFERENCE_PNG)
+        target = self.calibration_dir / TACTILE_REFERENCE_PNG
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-        save_marker_reference(self.reference, self.calibration_dir / f"{path.stem}-{stamp}.png")
+        # the kept copy first: whatever fails later, this capture is on disk
+        save_marker_reference(self.reference, self.calibration_dir / f"{target.stem}-{stamp}.png")
+        path = save_marker_reference(self.reference, target).resolve()
         setter = getattr(self.sensor, "set_marker_reference", None)
         if callable(setter):
             setter(self.reference)

@@ -110,7 +110,7 @@ class GelSightMini(TactileSensor):
             try:
                 self._marker_reference = load_marker_reference(self.settings.marker_reference)
             except DataError as err:
-                raise ConfigurationError(f"devices.tactile ({name}): {err}") from err
+                raise ConfigurationError(f"devices.tactile ({name}, gelsight_mini): marker_reference: {err}") from err
 
     @classmethod
     def from_settings(cls, name: str, settings: dict[str, Any]) -> GelSightMini:

@@ -27,8 +27,8 @@ from farm_core.force.preprocess import CROP_WH, ContactHighPass, check_crop, fea
 
 ImageU8 = npt.NDArray[np.uint8]
 
-#: frames median-combined into a reference (one second of the sensor at 25 Hz)
-REFERENCE_FRAMES = 25
+#: seconds of the sensor's frames median-combined into a reference
+REFERENCE_SECONDS = 1.0
 #: fewest marker dots a reference must show: the pad has 63 in view; a press or a smudge hides some
 MIN_REFERENCE_DOTS = 40
 #: largest local contact signal (grey levels: the 4 px mean of the marker-free high-pass's magnitude) of a
@@ -42,16 +42,18 @@ MAX_LATTICE_RESIDUAL_PX = 2.5
 _CONTACT_SMOOTH_PX = 4.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MarkerReference:
-    """A sensor's no-contact crop (240x320x3 uint8 RGB) and a digest of its pixels (what caches key on)."""
+    """A sensor's no-contact crop (240x320x3 uint8 RGB, read-only) and a digest of its pixels (what caches
+    key on)."""
 
     image: ImageU8
     digest: str
 
     @classmethod
     def of(cls, image: ImageU8) -> MarkerReference:
-        crop = np.ascontiguousarray(check_crop(np.asarray(image)))
+        crop = np.array(check_crop(np.asarray(image)), dtype=np.uint8, order="C")  # a copy: nobody else edits it
+        crop.flags.writeable = False
         return cls(crop, hashlib.blake2b(crop.tobytes(), digest_size=12).hexdigest())
 
 
@@ -93,6 +95,8 @@ def check_reference(crop: ImageU8, dot_ratio: float = 0.85) -> ReferenceCheck:
             "check that the sensor's LEDs are on and the gel is clean and uncovered"
         )
     origin, basis = fit_lattice(points)
+    if abs(float(np.linalg.det(basis))) < 1e-6 * MARKER_SPACING_PX**2:
+        raise CalibrationError("the tactile reference's dots lie on a line, not on the sensor's marker lattice")
     ij = np.round(np.linalg.solve(basis, (points - origin).T).T)
     residual = float(np.median(np.linalg.norm(points - (origin + ij @ basis.T), axis=1)))
     pitch = float(np.linalg.norm(basis, axis=0).mean())
@@ -116,7 +120,10 @@ def reference_from_frames(frames: Sequence[ImageU8]) -> tuple[MarkerReference, R
     by :func:`check_reference`."""
     if len(frames) == 0:
         raise CalibrationError("no tactile frames to make a reference from: is the sensor streaming?")
-    stack = np.stack([check_crop(np.asarray(f)) for f in frames])
+    try:
+        stack = np.stack([check_crop(np.asarray(f)) for f in frames])
+    except DataError as err:
+        raise CalibrationError(f"tactile reference: {err}") from err
     median = np.median(stack, axis=0) if len(frames) > 1 else stack[0]
     crop = np.asarray(np.round(median), dtype=np.uint8)
     return MarkerReference.of(crop), check_reference(crop)
@@ -136,8 +143,9 @@ def save_marker_reference(reference: MarkerReference, path: str | Path) -> Path:
 
 def load_marker_reference(path: str | Path) -> MarkerReference:
     """A reference PNG (a 320x240 crop, or a raw sensor frame, which gets the FEATS crop), checked by
-    :func:`check_reference`; raises :class:`DataError` naming the file and what is wrong."""
-    p = Path(path)
+    :func:`check_reference`; raises :class:`DataError` naming the file and what is wrong. A relative
+    ``path`` is taken from the working directory, like the rig's other calibration files."""
+    p = Path(path).expanduser().resolve()  # the message names the file that was looked for
     bgr = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None
     if bgr is None:
         raise DataError(

@@ -4,7 +4,9 @@ rig, and used by the force pipeline, the recorder's force stream and the live vi
 
 from __future__ import annotations
 
+import itertools
 import json
+import tomllib
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -30,7 +32,9 @@ from sim.tactile.render import GelSightRenderer, RenderConfig, default_appearanc
 
 
 def _rgb(path: Path) -> np.ndarray:
-    return np.ascontiguousarray(cv2.imread(str(path))[..., ::-1])
+    bgr = cv2.imread(str(path))
+    assert bgr is not None, path
+    return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def _no_contact_frames(n: int, seed: int = 3) -> list[np.ndarray]:
@@ -62,8 +66,10 @@ def test_the_median_reference_saves_and_loads_back(tmp_path: Path) -> None:
     ref, check = reference_from_frames(frames)
     assert check.dots >= MIN_REFERENCE_DOTS and ref.image.shape == (240, 320, 3)
     # the median removes the camera noise: closer to every frame than the frames are to each other
-    spread = np.abs(frames[0].astype(int) - frames[1].astype(int)).mean()
-    assert np.abs(ref.image.astype(int) - frames[0].astype(int)).mean() < spread
+    spread = min(np.abs(a.astype(int) - b.astype(int)).mean() for a, b in itertools.pairwise(frames))
+    assert max(np.abs(ref.image.astype(int) - f.astype(int)).mean() for f in frames) < spread
+    with pytest.raises(ValueError):
+        ref.image[0, 0, 0] = 1  # read-only: its digest stays true
     path = save_marker_reference(ref, tmp_path / "ref.png")
     loaded = load_marker_reference(path)
     assert loaded.digest == ref.digest and np.array_equal(loaded.image, ref.image)
@@ -84,7 +90,7 @@ def test_the_gelsight_driver_loads_its_reference_from_the_rig_settings(tmp_path:
     assert sensor.marker_reference is not None
     assert sensor.marker_reference.digest == load_marker_reference(ref).digest
     assert GelSightMini.from_settings("tactile", {"source": str(ref)}).marker_reference is None
-    cv2.imwrite(str(tmp_path / "pressed.png"), cv2.imread(str(gelsight_fixtures / "cuboid_10-2-284.png")))
+    cv2.imwrite(str(tmp_path / "pressed.png"), _rgb(gelsight_fixtures / "cuboid_10-2-284.png")[..., ::-1])
     for bad, why in ((tmp_path / "missing.png", "missing"), (tmp_path / "pressed.png", "touches the gel")):
         with pytest.raises(ConfigurationError, match=why):
             GelSightMini.from_settings("tactile", {"source": str(ref), "marker_reference": str(bad)})
@@ -96,21 +102,27 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
     from farm_core.recording.derived import feats_force_stream
     from farm_core.rig import RigConfig, build_rig
 
-    ref, _ = reference_from_frames(_no_contact_frames(5, seed=11))
+    other = _other_sensor(seed=1)
+    ref, _ = reference_from_frames([other.render(np.zeros((240, 320), np.float32)) for _ in range(5)])
     sensor = SimpleNamespace(marker_reference=ref)
     pipe = TactileForcePipeline.for_sensor(sensor)
     est = pipe.estimator
     assert est.marker_reference_digest == ref.digest and est.shear is not None
     assert np.allclose(est.shear.reference_px, detect_markers(ref.image, est.shear.dot_ratio))
     # one estimator per sensor pattern, shared; a sensor without its own keeps the shipped reference
+    shipped = TactileForcePipeline.for_sensor(None)
     assert TactileForcePipeline.for_sensor(sensor).estimator is est
-    assert TactileForcePipeline.for_sensor(None).estimator.marker_reference_digest is None
-    # a press with shear, seen by that sensor: its own pattern reads the shear
+    assert shipped.estimator is not est and shipped.estimator.marker_reference_digest is None
+    # a press with shear seen by that sensor: registered to its own pattern (not the shipped one), it reads
+    # the shear (how much better than the shipped pattern on average: test_another_sensor_reads_shear_...)
     gen = TactileDataGenerator(seed=4)
     sample = next(s for s in iter(gen.sample, None) if s.shear_m is not None and -s.total_n[2] > 6.0)
-    frame = TactileFrame(t_ns=0, image=sample.image, seq=0)
-    stream = feats_force_stream(sensor=sensor)
-    grid = stream.fn(frame)
+    frame = TactileFrame(t_ns=0, image=other.render(sample.depth_m, sample.shear_m), seq=0)
+    own, theirs = pipe(frame).estimate.total_n[:2], shipped(frame).estimate.total_n[:2]
+    assert np.abs(own - sample.total_n[:2]).max() < 0.05 * np.hypot(*sample.total_n[:2])
+    assert np.abs(own - theirs).max() > 1e-3
+    # the recorder's force stream for that sensor
+    grid = feats_force_stream(sensor=sensor).fn(frame)
     assert grid is not None and np.allclose(grid, pipe(frame).estimate.grid_n)
     # the live view picks the pipeline of the frame's rig's sensor
     rig = build_rig(RigConfig(name="sim", kind="sim", sim={"realtime": True, "camera_width": 160, "camera_height": 90}))
@@ -120,6 +132,8 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
         g, fz, source = view.force_of(frame, SimpleNamespace(tactile=sensor))  # type: ignore[arg-type]
         assert source == "feats" and g is not None and np.allclose(g, grid) and fz == pytest.approx(grid[2].sum())
         assert list(view._sensor_pipelines) == [ref.digest]
+        g_rig, _, _ = view.force_of(frame, rig)  # the simulated sensor has no reference of its own
+        assert g_rig is not None and np.allclose(g_rig, shipped(frame).estimate.grid_n)
     finally:
         view.close()
         rig.extras["world"].close()
@@ -133,6 +147,10 @@ def test_calibrate_tactile_reference_on_the_simulated_rig(tmp_path: Path, capsys
     assert png == tmp_path / "tactile_reference.png" and out["result"]["frames"] == 6
     assert out["result"]["dots"] >= MIN_REFERENCE_DOTS and out["rig_setting"] == f'marker_reference = "{png}"'
     assert load_marker_reference(png).digest == out["result"]["digest"]
+    # the printed line is valid TOML that a GelSight Mini's settings take as they are
+    setting = tomllib.loads(out["rig_setting"])
+    sensor = GelSightMini.from_settings("tactile", {"source": str(png), "raw": False, **setting})
+    assert sensor.marker_reference is not None and sensor.marker_reference.digest == out["result"]["digest"]
     record = json.loads((tmp_path / "tactile_reference.json").read_text())
     assert record["kind"] == "tactile-reference" and record["result"]["digest"] == out["result"]["digest"]
     assert len(list(tmp_path.glob("tactile_reference-*.png"))) == 1  # the timestamped copy
@@ -155,8 +173,12 @@ def _other_sensor(seed: int = 0, amplitude_px: float = 2.0, scale_px: int = 24) 
     mx, my = xs + field(), ys + field()
     moved = Appearance(
         gel_rgb=base.gel_rgb,
-        dot_alpha=cv2.remap(base.dot_alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
-        dot_rgb=cv2.remap(base.dot_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+        dot_alpha=np.asarray(
+            cv2.remap(base.dot_alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+        ),
+        dot_rgb=np.asarray(
+            cv2.remap(base.dot_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), np.float32
+        ),
     )
     return GelSightRenderer(moved, RenderConfig(seed=seed + 5))
 
@@ -172,7 +194,7 @@ def test_another_sensor_reads_shear_with_its_own_reference() -> None:
     own.set_marker_reference(ref.image)
     gen = TactileDataGenerator(DatasetConfig(randomize_appearance=False), seed=21)
     errors: dict[str, list[float]] = {"shipped": [], "own": []}
-    truth = []
+    truth: list[float] = []
     while len(truth) < 16:
         s = gen.sample()
         if s.shear_m is None:

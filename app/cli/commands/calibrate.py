@@ -12,6 +12,7 @@ marker-dot reference (``tactile_reference.png``; put its path in the rig file as
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -166,7 +167,8 @@ def run_tactile_reference(args: argparse.Namespace) -> int:
     finally:
         if world is not None:
             world.close()
-    result["rig_setting"] = f'marker_reference = "{result["result"]["image"]}"'
+    # a TOML basic string (JSON's escapes are TOML's), of the absolute path: the rig may be served from elsewhere
+    result["rig_setting"] = f"marker_reference = {json.dumps(result['result']['image'])}"
     progress(f"add to the rig file under [devices.tactile]: {result['rig_setting']}")
     emit(result, args.json)
     return 0
