@@ -54,7 +54,7 @@ from app.services.errors import ConflictError, InvalidRequestError, NotFoundErro
 from app.services.jobs import JobLive, JobManager, find_checkpoints, register_checkpoints
 from app.services.lab_runtime import EpisodeEnd, LabRuntime
 from app.services.metrics import equal_mass_w1, wilson_interval
-from app.services.rig_adapters import preload_policy_stack, repair_interrupted_episode
+from app.services.rig_adapters import preload_policy_stack, preload_sensor_estimator, repair_interrupted_episode
 from farm_core.datasets.schema import check_variant
 
 log = logging.getLogger(__name__)
@@ -111,6 +111,8 @@ class Lab:
             preload_policy_stack()
         if self.settings.connect_rig:
             self.runtime.start()
+            if self.settings.preload_policy_stack and self.runtime.rig is not None:
+                preload_sensor_estimator(self.runtime.rig.tactile)
 
     def recover_after_crash(self) -> dict[str, list[int]]:
         """Episodes still 'recording' become 'incomplete', running runs fail, orphaned jobs fail."""

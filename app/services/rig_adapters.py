@@ -309,11 +309,28 @@ def repair_interrupted_episode(folder: Path) -> EpisodeFiles | None:
     return None
 
 
+def preload_sensor_estimator(tactile: Any) -> None:
+    """Build the shared FEATS estimator registered to ``tactile``'s own marker reference (a connected
+    rig's tactile sensor) when it has one, so that no episode start waits for it either."""
+    reference = getattr(tactile, "marker_reference", None)
+    if reference is None:
+        return
+    try:
+        from farm_core.force.estimator import SIM_WEIGHTS
+        from farm_core.force.pipeline import TactileForcePipeline
+
+        if SIM_WEIGHTS.is_file():
+            TactileForcePipeline.for_sensor(tactile)
+    except Exception as err:  # the recorder reports a missing estimator itself when it needs one
+        log.warning("FEATS estimator for the sensor's marker reference not preloaded: %s", err)
+
+
 def preload_policy_stack() -> None:
     """Import torch and diffusers now, and build the shared FEATS estimator. Deployment runs load them in a
     worker thread; doing that for the first time while the simulated rig renders through Mesa's EGL
     crashes the process (triton's and Mesa's LLVM collide), so the server loads them before the rig
-    starts. The estimator's backend takes seconds to build; built here, no episode start waits for it."""
+    starts. The estimator's backend takes seconds to build; built here, no episode start waits for it
+    (a sensor with its own marker reference: :func:`preload_sensor_estimator` once the rig is up)."""
     for name in ("torch", "diffusers"):
         try:
             importlib.import_module(name)

@@ -206,3 +206,20 @@ def test_another_sensor_reads_shear_with_its_own_reference() -> None:
     shipped_mae, own_mae = np.mean(errors["shipped"]), np.mean(errors["own"])
     # against the shipped pattern the still dots are off by the patterns' difference, which reads as shear
     assert own_mae < 0.1 * np.mean(truth) and own_mae < 0.4 * shipped_mae, (own_mae, shipped_mae, np.mean(truth))
+
+
+def test_the_server_preloads_the_estimator_of_a_sensor_with_its_own_reference() -> None:
+    from app.services.rig_adapters import preload_sensor_estimator
+    from farm_core.force import estimator as estimator_module
+
+    other = _other_sensor(seed=2)
+    ref, _ = reference_from_frames([other.render(np.zeros((240, 320), np.float32)) for _ in range(3)])
+
+    def built() -> bool:
+        return any(e.marker_reference_digest == ref.digest for e in estimator_module._SHARED.values())
+
+    assert not built()
+    preload_sensor_estimator(SimpleNamespace(marker_reference=None))  # nothing to build
+    assert not built()
+    preload_sensor_estimator(SimpleNamespace(marker_reference=ref))
+    assert built()
