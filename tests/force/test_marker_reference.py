@@ -223,3 +223,48 @@ def test_the_server_preloads_the_estimator_of_a_sensor_with_its_own_reference() 
     assert not built()
     preload_sensor_estimator(SimpleNamespace(marker_reference=ref))
     assert built()
+
+
+def test_calibrate_and_doctor_a_gelsight_mini_through_its_driver(
+    tmp_path: Path, gelsight_fixtures: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The hardware path: the GelSight driver reads frames (a looped image source, through the same
+    cv2.VideoCapture code as a live sensor), the calibration makes the reference, the rig file takes it and
+    the doctor reports it."""
+    source = tmp_path / "frames"
+    source.mkdir()
+    nocontact = _rgb(gelsight_fixtures / "nocontact_rgb.png")
+    for i in range(3):
+        cv2.imwrite(str(source / f"{i:03d}.png"), nocontact[..., ::-1])
+    rig_text = f"""name = "gel-lab"
+kind = "hardware"
+[devices.tactile]
+driver = "gelsight_mini"
+source = "{source / "%03d.png"}"
+raw = false
+loop = true
+rate_hz = 50.0
+"""
+    rig = tmp_path / "lab.toml"
+    rig.write_text(rig_text)
+    assert cli(["doctor", "--rig", str(rig), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["devices"]["tactile"]["marker_reference"].startswith("shipped")
+    calib = tmp_path / "calibration"
+    argv = ["calibrate", "tactile-reference", "--rig", str(rig), "--yes", "--json", "--calibration-dir", str(calib)]
+    assert cli([*argv, "--frames", "5"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["result"]["dots"] == 63 and out["result"]["sensor"] == "gel-lab.tactile"
+    rig.write_text(rig_text + out["rig_setting"] + "\n")
+    assert cli(["doctor", "--rig", str(rig), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["devices"]["tactile"]["marker_reference"] == f"own ({out['result']['digest']})"
+    # a pressed gel is no reference: the capture fails and nothing is written over the saved one
+    pressed = _rgb(gelsight_fixtures / "cuboid_10-2-284.png")
+    for i in range(3):
+        cv2.imwrite(str(source / f"{i:03d}.png"), pressed[..., ::-1])
+    before = (calib / "tactile_reference.png").read_bytes()
+    capsys.readouterr()
+    assert cli([*argv, "--frames", "3"]) == 2
+    assert "touches the gel" in capsys.readouterr().err
+    assert (calib / "tactile_reference.png").read_bytes() == before

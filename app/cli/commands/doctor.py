@@ -117,6 +117,14 @@ def diagnose(rig_spec: str, timeout_s: float = 10.0) -> dict[str, Any]:
         else:
             entry = _with_timeout(maybe_dev, timeout_s)
         entry = {"driver": driver, "ok": entry["state"] == "ok", **entry, "elapsed_s": round(time.monotonic() - t0, 3)}
+        if kind == "tactile" and maybe_dev is not None:
+            # the estimator's marker shear reads this sensor's dots against its own pattern, or the shipped one
+            reference = getattr(maybe_dev, "marker_reference", None)
+            entry["marker_reference"] = (
+                f"own ({reference.digest})"
+                if reference is not None
+                else "shipped (a real sensor: run 'farm calibrate tactile-reference' and set marker_reference)"
+            )
         progress(f"doctor: {kind}: {entry['state']}: {entry['message']}")
         report["devices"][kind] = entry
     if world is not None and hasattr(world, "close"):
