@@ -126,12 +126,13 @@ def _measure(
     return out, grids
 
 
-def _issue_reference(args: argparse.Namespace, frame: np.ndarray) -> dict[str, Any]:
+def _issue_reference(args: argparse.Namespace, frame: np.ndarray, eager: ForceEstimator) -> dict[str, Any]:
     """The issue's reference computations timed here: the whole network (not windowed) in PyTorch, eager
-    fp32 and channels_last, from the staged uint8 image to the normalised grids."""
+    fp32 (``eager``, the run's reference estimator) and channels_last, from the staged uint8 image to the
+    normalised grids."""
     timed: dict[str, float] = {}
     for backend in ISSUE_REFERENCE_MS:
-        est = ForceEstimator.load(args.weights, backend=backend, threads=args.threads, windowed=False)
+        est = eager if backend == "eager" else ForceEstimator.load(args.weights, backend=backend, windowed=False)
         staged = est.staged([frame])
         timed[backend] = round(_time_ms(lambda e=est, s=staged: e.network_u8(s), args.iters, args.warmup), 3)
     factor = timed["channels_last"] / ISSUE_REFERENCE_MS["channels_last"]
@@ -173,7 +174,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "ms_per_frame_frame_to_totals": cpu[best]["ms_per_frame_frame_to_totals"] if best else None,
         "target_ms": TARGET_MS,
         "default_backend_whole_network": whole,
-        "issue_reference": _issue_reference(args, frames[0]),
+        "issue_reference": _issue_reference(args, frames[0], ref_est),
     }
     if torch.cuda.is_available():
         cuda: dict[str, Any] = {}

@@ -29,7 +29,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from farm_core.calibration.hand_eye import HandEyeConfig, HandEyeResult, calibra
 from farm_core.calibration.width_fit import SweepConfig, WidthFitConfig, fit_width_map, sweep_goals
 from farm_core.devices.interfaces import Arm, Camera, Gripper, PoseTracker, TactileSensor
 from farm_core.errors import CalibrationError, ConfigurationError
+
+if TYPE_CHECKING:
+    from farm_core.force.marker_reference import MarkerReference
 
 log = logging.getLogger(__name__)
 
@@ -350,7 +353,7 @@ class TactileReferenceFlow(CalibrationFlow):
         if self.frames < 1:
             raise ConfigurationError(f"a tactile reference needs at least 1 frame, got {self.frames}")
         self.timeout_s = timeout_s
-        self.reference: Any = None
+        self.reference: MarkerReference | None = None
 
     def _instruction(self) -> str:
         seconds = self.frames / max(self.sensor.rate_hz, 1e-6)

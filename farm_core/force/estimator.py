@@ -416,14 +416,14 @@ def shared_estimator(
     p = Path(weights).resolve()
     mtime = p.stat().st_mtime if p.is_file() else -1.0
     # weights that read shear from the network ignore a reference: one estimator for every sensor
-    uses_reference = marker_reference is not None and load_marker_shear(p) is not None
-    digest = marker_reference.digest if marker_reference is not None and uses_reference else None
+    reference = marker_reference if marker_reference is not None and load_marker_shear(p) is not None else None
+    digest = reference.digest if reference is not None else None
     key = (str(p), mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads, digest)
     with _SHARED_LOCK:
         est = _SHARED.get(key)
         if est is None:
             est = ForceEstimator.load(p, norm, backend=backend, threads=threads)
-            if marker_reference is not None and digest is not None and est.shear is not None:
-                est.set_marker_reference(marker_reference.image)
+            if reference is not None:
+                est.set_marker_reference(reference.image)
             _SHARED[key] = est.warm_up()
         return est
