@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -18,13 +19,23 @@ class ForceDisplayRanges:
     upscale: int = 6
 
 
+@lru_cache(maxsize=1)
+def _turbo_rgb() -> npt.NDArray[np.uint8]:
+    """OpenCV's turbo colour map as a 256x3 RGB table (``applyColorMap`` rebuilds it on every call, and
+    the live view colours three grids per tactile frame)."""
+    bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1), cv2.COLORMAP_TURBO)
+    return np.ascontiguousarray(bgr.reshape(256, 3)[:, ::-1])
+
+
 def colorize_channel(channel: npt.NDArray[np.floating], lo: float, hi: float, upscale: int) -> npt.NDArray[np.uint8]:
     """A 24x32 channel as an (24*upscale)x(32*upscale)x3 uint8 RGB image (turbo colour map, lo..hi)."""
     scaled = np.clip((np.asarray(channel, dtype=np.float64) - lo) / (hi - lo), 0.0, 1.0)
     u8 = (scaled * 255.0).astype(np.uint8)
-    bgr = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
-    big = cv2.resize(bgr, (u8.shape[1] * upscale, u8.shape[0] * upscale), interpolation=cv2.INTER_NEAREST)
-    return np.ascontiguousarray(big[:, :, ::-1])
+    rgb = _turbo_rgb()[u8]
+    return np.asarray(
+        cv2.resize(rgb, (u8.shape[1] * upscale, u8.shape[0] * upscale), interpolation=cv2.INTER_NEAREST),
+        dtype=np.uint8,
+    )
 
 
 def colorize_grid(

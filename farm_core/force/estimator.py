@@ -32,9 +32,11 @@ from farm_core.force.preprocess import (
     BackgroundSwap,
     CellAlignedHighPass,
     ContactHighPass,
+    GreyLevels,
     ImageU8,
     check_crop,
     feats_crop,
+    grey_levels,
     to_input_tensor,
 )
 from farm_core.force.windowed import WindowedFeatsUNet
@@ -361,10 +363,13 @@ class ForceEstimator:
         through the input stage when there is one."""
         return self._stage(self.crops(frames, raw))
 
-    def _stage(self, crops: list[ImageU8]) -> list[ImageU8]:
-        if self.input_transform is None:
+    def _stage(self, crops: list[ImageU8], levels: Sequence[GreyLevels] | None = None) -> list[ImageU8]:
+        t = self.input_transform
+        if t is None:
             return crops
-        return [self.input_transform(c) for c in crops]
+        if levels is not None and isinstance(t, ContactHighPass | CellAlignedHighPass):
+            return [t(c, lv) for c, lv in zip(crops, levels, strict=True)]
+        return [t(c) for c in crops]
 
     def network_u8(self, staged: Sequence[ImageU8]) -> npt.NDArray[np.float32]:
         """Normalised network output N x 3 x 24 x 32 for :meth:`staged` images, the way
@@ -379,11 +384,14 @@ class ForceEstimator:
         if len(frames) == 0:
             return []
         crops = self.crops(frames, raw)
-        out = self.network_u8(self._stage(crops))
+        # the high-pass stages and the marker shear compare pixels with the same local brightness: once
+        shares = self.shear is not None and isinstance(self.input_transform, ContactHighPass | CellAlignedHighPass)
+        levels = [grey_levels(c) for c in crops] if shares else None
+        out = self.network_u8(self._stage(crops, levels))
         g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
         if self.shear is not None:
             for i, crop in enumerate(crops):
-                g[i, :2] = self.shear.grids(crop, g[i, 2])
+                g[i, :2] = self.shear.grids(crop, g[i, 2], levels[i] if levels is not None else None)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

@@ -34,7 +34,7 @@ import numpy.typing as npt
 
 from farm_core.errors import DataError
 from farm_core.force.network import OUTPUT_SIZE
-from farm_core.force.preprocess import CHANNEL_MEAN, half_resolution_blur
+from farm_core.force.preprocess import GreyLevels, grey_levels
 
 F64 = npt.NDArray[np.float64]
 ImageU8 = npt.NDArray[np.uint8]
@@ -84,15 +84,15 @@ def _pixel_coords() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     return xs.ravel(), ys.ravel()
 
 
-def detect_markers(rgb: ImageU8, dot_ratio: float = 0.85) -> F64:
+def detect_markers(rgb: ImageU8, dot_ratio: float = 0.85, levels: GreyLevels | None = None) -> F64:
     """Centres (n, 2) in px (x, y) of the marker dots of a 240x320x3 uint8 RGB crop: darkness-weighted
     centroids of the dark blobs of marker size; blobs cut by the image border are left out (their centroid
-    is biased)."""
+    is biased). ``levels``: the crop's :func:`~farm_core.force.preprocess.grey_levels`, if at hand."""
     if rgb.shape != (*CROP_HW, 3) or rgb.dtype != np.uint8:
         raise DataError(f"marker detection needs a 240x320x3 uint8 RGB crop, got {rgb.shape} {rgb.dtype}")
-    gray = np.asarray(cv2.transform(rgb.astype(np.float32), CHANNEL_MEAN), np.float32)
-    dark = half_resolution_blur(gray, 24.0)
-    dark *= np.float32(dot_ratio)
+    lv = levels if levels is not None else grey_levels(rgb)
+    gray = lv.gray
+    dark = lv.brightness * np.float32(dot_ratio)
     dark -= gray
     np.maximum(dark, 0.0, out=dark)
     mask = cv2.morphologyEx((dark > 0).view(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
@@ -301,11 +301,13 @@ class MarkerShear:
             "dot_ratio": self.dot_ratio,
         }
 
-    def displacement_feature(self, rgb: ImageU8, normal_grid_n: npt.ArrayLike) -> F64:
-        """``contact_area * u0`` (2,) in px^3: what the shear total is ``gain`` times."""
+    def displacement_feature(self, rgb: ImageU8, normal_grid_n: npt.ArrayLike, levels: GreyLevels | None = None) -> F64:
+        """``contact_area * u0`` (2,) in px^3: what the shear total is ``gain`` times. ``levels``: the crop's
+        :func:`~farm_core.force.preprocess.grey_levels` when the caller has them (the estimator's input stage
+        computes them too)."""
         if -float(np.asarray(normal_grid_n).sum()) < MIN_NORMAL_N:
             return np.zeros(2)
-        points = detect_markers(rgb, self.dot_ratio)
+        points = detect_markers(rgb, self.dot_ratio, levels)
         if len(points) < MIN_DOTS:
             return np.zeros(2)
         drag, area_px = drag_profile(normal_grid_n)
@@ -330,22 +332,24 @@ class MarkerShear:
             return np.zeros(2)
         return np.asarray(area_px * (g @ d) / den, dtype=np.float64)
 
-    def totals(self, rgb: ImageU8, normal_grid_n: npt.ArrayLike) -> F64:
+    def totals(self, rgb: ImageU8, normal_grid_n: npt.ArrayLike, levels: GreyLevels | None = None) -> F64:
         """Shear totals (fx, fy) in N (FEATS signs: x along image columns, y along rows), at most
         ``MAX_FRICTION`` times the normal force (the gel slips beyond)."""
-        f = self.gain_n_per_px3 * self.displacement_feature(rgb, normal_grid_n)
+        f = self.gain_n_per_px3 * self.displacement_feature(rgb, normal_grid_n, levels)
         limit = MAX_FRICTION * max(0.0, -float(np.asarray(normal_grid_n).sum()))
         norm = float(np.hypot(f[0], f[1]))
         return f * (limit / norm) if norm > limit else f
 
-    def grids(self, rgb: ImageU8, normal_grid_n: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    def grids(
+        self, rgb: ImageU8, normal_grid_n: npt.ArrayLike, levels: GreyLevels | None = None
+    ) -> npt.NDArray[np.float32]:
         """2 x 24 x 32 shear grids (N per cell): the totals spread in proportion to the normal force."""
         normal = np.clip(-np.asarray(normal_grid_n, dtype=np.float64), 0.0, None)
         out = np.zeros((2, *OUTPUT_SIZE), np.float32)
         total = float(normal.sum())
         if total <= 0.0:
             return out
-        f = self.totals(rgb, normal_grid_n)
+        f = self.totals(rgb, normal_grid_n, levels)
         w = normal / total
         out[0], out[1] = w * f[0], w * f[1]
         return out

@@ -10,6 +10,7 @@ geometric part.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -101,6 +102,30 @@ class BackgroundSwap:
 CHANNEL_MEAN = np.full((1, 3), 1.0 / 3.0, np.float32)
 
 
+#: Gaussian sigma (px) of the local brightness that marker dots are darker than (a few dot pitches wide)
+DOT_BRIGHTNESS_SIGMA_PX = 24.0
+
+
+@dataclass(frozen=True)
+class GreyLevels:
+    """A 240x320 crop's grey level (channel mean, float32) and its local brightness (a Gaussian of
+    :data:`DOT_BRIGHTNESS_SIGMA_PX`): what both the input stage's dot filling and the marker detection
+    compare pixels against, computed once per frame when both run (:func:`grey_levels`). Read-only."""
+
+    gray: npt.NDArray[np.float32]
+    brightness: npt.NDArray[np.float32]
+
+
+def grey_levels(crop: ImageU8 | npt.NDArray[np.float32]) -> GreyLevels:
+    """:class:`GreyLevels` of a 240x320x3 RGB crop (uint8, or float32 grey levels)."""
+    f = np.asarray(crop, dtype=np.float32)
+    gray = np.asarray(cv2.transform(f, CHANNEL_MEAN), dtype=np.float32)
+    brightness = half_resolution_blur(gray, DOT_BRIGHTNESS_SIGMA_PX)
+    gray.setflags(write=False)
+    brightness.setflags(write=False)
+    return GreyLevels(gray, brightness)
+
+
 def half_resolution_blur(img: npt.NDArray[np.float32], sigma_px: float) -> npt.NDArray[np.float32]:
     """A Gaussian of ``sigma_px`` (full-resolution px) of a 240x320 float32 image (any channels), computed
     at 160x120 and resized back: the wide low-passes of the input stages and the marker detection."""
@@ -158,25 +183,25 @@ class ContactHighPass:
             "position_code": self.position_code,
         }
 
-    def __call__(self, frame: ImageU8) -> ImageU8:
-        """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches)."""
-        gel = self.signal(frame)
+    def __call__(self, frame: ImageU8, levels: GreyLevels | None = None) -> ImageU8:
+        """240x320x3 uint8 RGB -> 240x320x3 uint8 high-pass image (mid-grey where nothing touches);
+        ``levels``: the frame's :func:`grey_levels` when the caller has them."""
+        gel = self.signal(frame, levels)
         gel *= self.gain
         gel += self._offset  # mid-grey (and the position code)
         np.clip(gel, 0, 255, out=gel)
         return gel.astype(np.uint8)
 
-    def signal(self, frame: ImageU8) -> npt.NDArray[np.float32]:
+    def signal(self, frame: ImageU8, levels: GreyLevels | None = None) -> npt.NDArray[np.float32]:
         """240x320x3 uint8 RGB -> 240x320x3 float32 marker-free high-pass (grey levels, signed, before the
-        gain; zero where nothing touches)."""
+        gain; zero where nothing touches). ``levels``: the frame's :func:`grey_levels`, if at hand."""
         # OpenCV kernels throughout: the same numbers as the numpy formulation in the class docstring (IEEE
         # products and quotients), without numpy's slow broadcasting over 3 channels (this runs on every
         # frame in front of the estimator)
         f = np.asarray(check_crop(np.asarray(frame)), dtype=np.float32)
-        gray = np.asarray(cv2.transform(f, CHANNEL_MEAN), dtype=np.float32)
-        threshold = half_resolution_blur(gray, 24.0)
-        threshold *= self.dot_ratio
-        dots = cv2.dilate(cv2.compare(gray, threshold, cv2.CMP_LT), self._kernel)  # 255 on marker dots
+        lv = levels if levels is not None else grey_levels(f)
+        threshold = lv.brightness * np.float32(self.dot_ratio)
+        dots = cv2.dilate(cv2.compare(lv.gray, threshold, cv2.CMP_LT), self._kernel)  # 255 on marker dots
         keep_u8 = cv2.bitwise_not(dots)
         keep = keep_u8.astype(np.float32)
         keep *= 1.0 / 255.0
@@ -261,10 +286,11 @@ class CellAlignedHighPass:
         hp = self.highpass
         return {"gain": self.gain, "sigma_px": hp.sigma_px, "dot_ratio": hp.dot_ratio, "dot_grow_px": hp.dot_grow_px}
 
-    def __call__(self, frame: ImageU8) -> ImageU8:
+    def __call__(self, frame: ImageU8, levels: GreyLevels | None = None) -> ImageU8:
         """240x320x3 uint8 RGB -> 240x320x3 uint8: mid-grey, with the pad's gained high-pass resampled onto
-        the head's 52x132 centre."""
-        smooth = cv2.GaussianBlur(self.highpass.signal(frame), (0, 0), sigmaX=self._sigma_x, sigmaY=self._sigma_y)
+        the head's 52x132 centre; ``levels``: the frame's :func:`grey_levels` when the caller has them."""
+        signal = self.highpass.signal(frame, levels)
+        smooth = cv2.GaussianBlur(signal, (0, 0), sigmaX=self._sigma_x, sigmaY=self._sigma_y)
         small = np.asarray(
             cv2.remap(smooth, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
             dtype=np.float32,

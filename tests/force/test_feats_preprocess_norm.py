@@ -237,3 +237,18 @@ def test_cell_aligned_stage_round_trips_through_a_checkpoint(tmp_path: Path) -> 
     path.with_suffix(".json").write_text(json.dumps(cfg))
     with pytest.raises(DataError, match="unknown parameters"):
         load_input_transform(path)
+
+
+def test_grey_levels_are_computed_once_for_the_stage_and_the_dots(gelsight_fixtures: Path) -> None:
+    """The estimator hands one frame's grey levels to both the input stage and the marker detection: the
+    same results as each computing them, and the levels cannot be changed by either."""
+    from farm_core.force.marker_shear import detect_markers
+    from farm_core.force.preprocess import CellAlignedHighPass, grey_levels
+
+    stage = CellAlignedHighPass()
+    for name in ("nocontact_rgb.png", "cuboid_10-2-284.png"):
+        frame = cv2.imread(str(gelsight_fixtures / name))[..., ::-1].copy()
+        levels = grey_levels(frame)
+        assert not levels.gray.flags.writeable and not levels.brightness.flags.writeable
+        assert np.array_equal(stage(frame, levels), stage(frame))
+        assert np.array_equal(detect_markers(frame, levels=levels), detect_markers(frame))

@@ -46,3 +46,11 @@ def test_channel_maps_linearly_between_lo_and_hi() -> None:
     assert np.array_equal(img[0, 0], _turbo(0))
     assert np.array_equal(img[0, 1], _turbo(127))
     assert np.array_equal(img[0, 2], _turbo(255))
+
+
+def test_every_level_is_opencvs_turbo() -> None:
+    """The colour table is OpenCV's turbo map, level for level (read once instead of per image)."""
+    levels = np.arange(256, dtype=np.float64).reshape(16, 16) / 255.0
+    img = colorize_channel(levels, 0.0, 1.0, 1)
+    u8 = (np.clip(levels, 0, 1) * 255.0).astype(np.uint8)
+    assert np.array_equal(img, cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)[..., ::-1])
