@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from farm_core.devices.base import Device
@@ -51,3 +52,31 @@ def test_use_before_connect_and_stale_latest() -> None:
         dev.emit(0)  # t_ns = 0 on the monotonic clock: very old
         with pytest.raises(StaleSampleError, match="old"):
             dev.read_latest(0.001)
+
+
+@dataclass(frozen=True)
+class _Frame:
+    t_ns: int
+    image: np.ndarray
+
+
+class _Camera(Device[_Frame]):
+    def _connect(self) -> None:
+        pass
+
+    def _disconnect(self) -> None:
+        pass
+
+    def emit(self, image: np.ndarray) -> None:
+        self._publish(_Frame(1, image))
+
+
+def test_published_arrays_are_read_only() -> None:
+    """Readers share a published sample: none of them can change what another records."""
+    dev = _Camera("camera")
+    with dev:
+        dev.emit(np.zeros((4, 4), np.uint8))
+        frame = dev.read(timeout_s=0.1)
+        with pytest.raises(ValueError, match="read-only"):
+            frame.image[0, 0] = 1
+    assert not frame.image.any()

@@ -26,10 +26,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -70,6 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="nice increment of the view's threads (default: LiveViewConfig.thread_nice; 0: the rig's priority)",
+    )
+    parser.add_argument(
+        "--record",
+        action="store_true",
+        help="record the demonstration during the measurement, as a person does while watching (the recorder's"
+        " FEATS force and ArUco width streams run too)",
     )
     parser.add_argument(
         "--resend-unchanged",
@@ -257,6 +266,46 @@ class ExpertDemo:
         self.env.close()
 
 
+class _BenchRecording:
+    """The demonstration recorded while it streams, as the lab does (thread mode, the derived streams on)."""
+
+    def __init__(self, rig: Any, task: str) -> None:
+        from app.cli.commands.record import derived_streams
+        from farm_core.recording import Recorder, RecorderConfig
+
+        self.missing: list[str] = []
+        self.root = Path(tempfile.mkdtemp(prefix="farm-bench-stream-"))
+        self.recorder = Recorder(
+            rig,
+            self.root,
+            RecorderConfig(required=("camera", "tactile", "pose"), record_arm=False),
+            derived=derived_streams(rig, False, False, self.missing),
+        )
+        self.recorder.start(task=task, operator="bench stream")
+
+    def finish(self) -> dict[str, Any]:
+        """Save the episode and report each stream's count, rate and dropped frames; the folder is removed."""
+        try:
+            meta = self.recorder.save()
+            self.recorder.stop()
+            return {
+                "streams": {
+                    name: {"count": st.count, "rate_hz": round(st.rate_hz, 2), "dropped_frames": st.dropped_frames}
+                    for name, st in meta.streams.items()
+                },
+                "missing": self.missing,
+            }
+        finally:
+            shutil.rmtree(self.root, ignore_errors=True)
+
+
+def _feats_counts(view: LiveView) -> dict[str, int]:
+    """The live view's FEATS estimator's counters (zero while it has none)."""
+    pipe = view.feats_pipeline
+    est = pipe.estimator if pipe is not None else None
+    return {"computed": getattr(est, "frames_computed", 0), "shared": getattr(est, "frames_shared", 0)}
+
+
 def _cpu_s(proc: psutil.Process) -> float:
     c = proc.cpu_times()
     return float(c.user + c.system)
@@ -308,7 +357,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
             for v in arrivals.values():
                 v.clear()
-            progress(f"streaming to one websocket client for {args.seconds:.0f} s")
+            recording = _BenchRecording(rig, args.task) if args.record else None
+            feats = _feats_counts(view)
+            during = " while recording" if recording is not None else ""
+            progress(f"streaming to one websocket client for {args.seconds:.0f} s{during}")
             load0 = os.getloadavg()[0]
             c0, t0 = _cpu_s(proc), time.monotonic()
             threads0 = _thread_cpu_s(proc, not_view)
@@ -329,6 +381,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 if d
             }
             load1 = os.getloadavg()[0]
+            feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view).items()}
+            recorded = recording.finish() if recording is not None else None
             client.close()
             streams: dict[str, Any] = {}
             for name in IMAGE_STREAMS:
@@ -395,6 +449,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cpu_share_per_thread": n_cpu / max(load, float(n_cpu)),
         "task": args.task,
         "produced_fps": produced,
+        # forward passes of the FEATS estimator per second, and frames whose estimate was shared (the live
+        # view and the recorder read the same frames)
+        "feats_frames_per_s": feats_frames,
+        "recording": recorded,
         "sim_behind_realtime_s": demo.behind_s,
         "episodes": demo.episodes,
         "targets": {"fps>=25": fps_ok, "p95_latency_ms<=100": lat_ok},

@@ -610,6 +610,12 @@ class LiveView:
                     return
             self._stop.wait(self.config.weights_poll_s)
 
+    @property
+    def feats_pipeline(self) -> Any:
+        """The loaded FEATS pipeline (None while it loads or without FEATS)."""
+        with self._pipeline_lock:
+            return self._pipeline
+
     def _pipeline_for(self, rig: Rig | None) -> Any:
         """The FEATS pipeline for ``rig``'s tactile sensor (None while FEATS loads): the loaded one, or, for
         a sensor with its own marker reference and weights with a marker shear, the shared estimator

@@ -7,11 +7,14 @@ when it is older than ``max_age_s``.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from types import TracebackType
 from typing import Generic, Protocol, Self, TypeVar
+
+import numpy as np
 
 from farm_core.clock import Clock, MonotonicClock, s_to_ns
 from farm_core.errors import DeviceError, NotConnectedError, StaleSampleError
@@ -23,6 +26,21 @@ class _Timestamped(Protocol):
 
 
 S = TypeVar("S", bound=_Timestamped)
+
+
+def freeze_arrays(sample: object) -> None:
+    """Make the numpy arrays of a dataclass sample read-only, in place.
+
+    A published sample is shared by every reader (the recorder, the live view, the controller): nobody may
+    change what another records, and readers may key results on a frame's image (the force estimator does,
+    so the recorder and the live view estimate each tactile frame once).
+    """
+    if not dataclasses.is_dataclass(sample):
+        return
+    for f in dataclasses.fields(sample):
+        value = getattr(sample, f.name)
+        if isinstance(value, np.ndarray) and value.flags.writeable:
+            value.setflags(write=False)
 
 
 class SampleBuffer(Generic[S]):
@@ -142,6 +160,7 @@ class Device(ABC, Generic[S]):
 
     # -- samples ---------------------------------------------------------------------------------
     def _publish(self, sample: S) -> None:
+        freeze_arrays(sample)
         self._buffer.publish(sample)
 
     def subscribe(self, fn: Callable[[S], None]) -> Callable[[], None]:

@@ -23,6 +23,7 @@ import numpy.typing as npt
 import torch
 
 from farm_core.errors import DataError
+from farm_core.force.frame_estimates import FrameEstimates, shareable
 from farm_core.force.marker_reference import MarkerReference
 from farm_core.force.marker_shear import MarkerShear
 from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
@@ -201,6 +202,10 @@ def default_threads() -> int:
     return max(1, min(DEFAULT_MAX_THREADS, (os.cpu_count() or 1) - SPARE_CORES))
 
 
+#: how many recent read-only frames an estimator remembers the estimates of: over a second of a 25 Hz
+#: sensor, the most the recorder's force stream lags the live view by on a loaded machine
+ESTIMATE_CACHE_FRAMES = 32
+
 #: backends that run only on the CPU, and what a CUDA estimator uses instead of them
 CPU_ONLY_BACKENDS = ("openvino",)
 CUDA_FALLBACK_BACKEND = "channels_last"
@@ -254,13 +259,24 @@ class ForceEstimator:
             self.net = WindowedFeatsUNet(self.model, region, CELL_ALIGNED_BACKGROUND_U8 / 255.0).to(self.device).eval()
         self.normalization = normalization
         self.input_transform = input_transform
-        self.shear = shear
+        self._estimates: FrameEstimates[ForceEstimate] = FrameEstimates(ESTIMATE_CACHE_FRAMES)
+        self._shear = shear
         #: the digest of the sensor reference the marker shear registers to (None: the shipped one)
         self.marker_reference_digest: str | None = None
         self.threads = threads
         self._runner: Any = None
         self._runner_lock = threading.Lock()
         self._input_dtype = torch.float32
+
+    @property
+    def shear(self) -> MarkerShear | None:
+        """The marker shear (None: the network's shear channels)."""
+        return self._shear
+
+    @shear.setter
+    def shear(self, shear: MarkerShear | None) -> None:
+        self._shear = shear
+        self._estimates.clear()  # estimates made with the old one no longer hold
 
     def warm_up(self) -> ForceEstimator:
         """Build the backend now (trace, convert, compile: up to seconds), not on the first frame."""
@@ -380,7 +396,36 @@ class ForceEstimator:
         return self.network(x).cpu().numpy().astype(np.float32, copy=False)
 
     def estimate_batch(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ForceEstimate]:
-        """Estimates for a batch of frames (one forward pass)."""
+        """Estimates for a batch of frames (one forward pass for those not estimated recently).
+
+        A read-only frame (devices publish their images read-only, :func:`farm_core.devices.base.freeze_arrays`)
+        that is one of the last :data:`ESTIMATE_CACHE_FRAMES` this estimator saw, or that another thread is
+        estimating, gets that estimate, read-only itself (:mod:`farm_core.force.frame_estimates`): the
+        recorder and the live view read the same frames, and each is estimated once. Writeable frames are
+        always computed (their content may have changed since).
+        """
+
+        def compute(indices: list[int]) -> list[ForceEstimate]:
+            estimates = self._compute_batch([frames[i] for i in indices], raw)
+            for i, e in zip(indices, estimates, strict=True):
+                if shareable(frames[i]):  # the estimate is shared by every caller that gets it
+                    e.grid_n.setflags(write=False)
+                    e.total_n.setflags(write=False)
+            return estimates
+
+        return self._estimates.get(frames, raw, compute)
+
+    @property
+    def frames_computed(self) -> int:
+        """Frames estimated by a forward pass so far."""
+        return self._estimates.computed
+
+    @property
+    def frames_shared(self) -> int:
+        """Frames given an estimate made for another caller so far."""
+        return self._estimates.shared
+
+    def _compute_batch(self, frames: Sequence[ImageU8], raw: bool) -> list[ForceEstimate]:
         if len(frames) == 0:
             return []
         crops = self.crops(frames, raw)

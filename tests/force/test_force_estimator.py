@@ -151,3 +151,52 @@ def test_pipelines_share_one_warmed_up_estimator() -> None:
     assert a.estimator is b.estimator is shared_estimator(SIM_WEIGHTS)
     assert a.estimator._runner is not None  # built when first shared
     assert shared_estimator(SIM_WEIGHTS, threads=1) is not a.estimator  # other settings, another one
+
+
+def test_a_shared_frame_is_estimated_once(estimator: ForceEstimator) -> None:
+    """The recorder's force stream and the live view read the same published (read-only) frames: the second
+    reader gets the first one's estimate without another forward pass. A writeable frame may have changed
+    since, so it is always estimated; a new marker shear drops what was remembered."""
+    from farm_core.devices.base import freeze_arrays
+    from farm_core.force import estimator as estimator_module
+    from farm_core.recording.derived import feats_force_stream
+
+    est = ForceEstimator.load(SIM_WEIGHTS)
+    passes: list[int] = []
+    network = est.network_u8
+    est.network_u8 = lambda staged: passes.append(len(staged)) or network(staged)  # type: ignore[method-assign]
+    depth, total = cuboid_press(normal_force_n=6.0)
+    image = default_renderer()(GelContact(depth_m=depth, grid_n=grid_from_depth(depth, total)))
+    frame = TactileFrame(t_ns=5, image=image.copy(), seq=1)
+    freeze_arrays(frame)
+    recorded = feats_force_stream(TactileForcePipeline(est)).fn(frame)
+    shown = TactileForcePipeline(est)(frame)
+    assert passes == [1]
+    assert np.array_equal(recorded, shown.estimate.grid_n) and shown.normal_force_n < -1.0
+    assert not shown.estimate.grid_n.flags.writeable  # the estimate is shared too
+    # a batch with the remembered frame and a new one computes only the new one
+    nothing = GelContact(depth_m=np.zeros_like(depth), grid_n=np.zeros((3, 24, 32)))
+    other = TactileFrame(t_ns=6, image=default_renderer()(nothing), seq=2)
+    freeze_arrays(other)
+    both = TactileForcePipeline(est).process_batch([frame, other])
+    assert passes == [1, 1] and both[0].estimate is shown.estimate and abs(both[1].normal_force_n) < 0.2
+    # writeable frames are estimated every time, and reflect their current content
+    mutable = image.copy()
+    est.estimate(mutable)
+    mutable[:] = other.image
+    again = est.estimate(mutable)
+    assert passes == [1, 1, 1, 1] and abs(again.fz_n) < 0.2
+    # only the last ESTIMATE_CACHE_FRAMES frames are kept, and a new marker shear forgets them
+    others = [image.copy() for _ in range(estimator_module.ESTIMATE_CACHE_FRAMES)]
+    for f in others:
+        f.setflags(write=False)
+    est.estimate_batch(others)
+    n = len(passes)
+    est.estimate(frame.image)
+    assert len(passes) == n + 1
+    est.estimate(others[-1])
+    assert len(passes) == n + 1
+    est.shear = est.shear
+    est.estimate(frame.image)
+    assert len(passes) == n + 2
+    assert est.frames_shared >= 3 and est.frames_computed == sum(passes)

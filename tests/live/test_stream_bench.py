@@ -22,6 +22,7 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         feats_threads=1,
         resend_unchanged=True,
         thread_nice=0,
+        record=False,
     )
     res = stream_bench.run(args)
     assert res["resend_unchanged"] is True and res["thread_nice"] == 0
@@ -39,3 +40,33 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
     # the simulation runs on the demonstration's thread, the view on its own named threads
     assert res["thread_cpu_cores"]["expert-demo"] > 0 and res["thread_cpu_cores"]["live-images"] > 0
+    assert res["recording"] is None and res["feats_frames_per_s"] == {"computed": 0.0, "shared": 0.0}
+
+
+def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
+    """Watching while recording: the recorder's FEATS force stream and the live view read the same tactile
+    frames, and the second to ask gets the first one's estimate (no second forward pass)."""
+    args = argparse.Namespace(
+        seconds=3.0,
+        baseline_seconds=1.0,
+        warmup_seconds=1.0,
+        port=0,
+        task="grape",
+        camera_width=212,
+        camera_height=120,
+        no_feats=False,
+        feats_threads=None,
+        resend_unchanged=False,
+        thread_nice=None,
+        record=True,
+    )
+    res = stream_bench.run(args)
+    assert res["force_source"].startswith("FEATS estimate")
+    rec = res["recording"]
+    assert rec["missing"] == [] and {"tactile", "force", "camera", "width"} <= set(rec["streams"])
+    # the derived force stream may lag and skip frames on a loaded machine; the tactile frames are all kept
+    assert 0 < rec["streams"]["force"]["count"] <= rec["streams"]["tactile"]["count"]
+    feats = res["feats_frames_per_s"]
+    assert feats["computed"] > 0 and feats["shared"] > 0
+    # every estimate the two readers asked for was made once: the forward passes are at most one per frame
+    assert feats["computed"] <= res["produced_fps"]["tactile"] * 1.05
