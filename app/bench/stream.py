@@ -283,11 +283,27 @@ class _BenchRecording:
         )
         self.recorder.start(task=task, operator="bench stream")
 
+    @property
+    def estimator(self) -> Any:
+        """The recorder's FEATS estimator (the process's shared one for the rig's tactile sensor)."""
+        from farm_core.force.pipeline import TactileForcePipeline
+
+        return TactileForcePipeline.for_sensor(self.recorder.rig.tactile).estimator
+
+    def abandon(self) -> None:
+        """Discard an episode still open and remove the folder (nothing to do after :meth:`finish`)."""
+        if self.recorder.recording:
+            self.recorder.discard()
+        self.recorder.stop()
+        shutil.rmtree(self.root, ignore_errors=True)
+
     def finish(self) -> dict[str, Any]:
         """Save the episode and report each stream's count, rate and dropped frames; the folder is removed."""
         try:
-            meta = self.recorder.save()
-            self.recorder.stop()
+            try:
+                meta = self.recorder.save()
+            finally:
+                self.recorder.stop()
             return {
                 "streams": {
                     name: {"count": st.count, "rate_hz": round(st.rate_hz, 2), "dropped_frames": st.dropped_frames}
@@ -299,11 +315,17 @@ class _BenchRecording:
             shutil.rmtree(self.root, ignore_errors=True)
 
 
-def _feats_counts(view: LiveView) -> dict[str, int]:
-    """The live view's FEATS estimator's counters (zero while it has none)."""
+def _feats_counts(view: LiveView, recording: _BenchRecording | None) -> dict[str, int]:
+    """Forward passes and shared frames of the FEATS estimators of the live view and the recorder (one
+    estimator when they share it, as with the defaults)."""
     pipe = view.feats_pipeline
-    est = pipe.estimator if pipe is not None else None
-    return {"computed": getattr(est, "frames_computed", 0), "shared": getattr(est, "frames_shared", 0)}
+    estimators = {id(e): e for e in (pipe.estimator if pipe is not None else None,) if e is not None}
+    if recording is not None:
+        estimators.setdefault(id(recording.estimator), recording.estimator)
+    return {
+        "computed": sum(e.frames_computed for e in estimators.values()),
+        "shared": sum(e.frames_shared for e in estimators.values()),
+    }
 
 
 def _cpu_s(proc: psutil.Process) -> float:
@@ -347,6 +369,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
+        recording: _BenchRecording | None = None
         try:
             arrivals, on_message = image_arrivals(view)
             client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
@@ -358,7 +381,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for v in arrivals.values():
                 v.clear()
             recording = _BenchRecording(rig, args.task) if args.record else None
-            feats = _feats_counts(view)
+            feats = _feats_counts(view, recording)
             during = " while recording" if recording is not None else ""
             progress(f"streaming to one websocket client for {args.seconds:.0f} s{during}")
             load0 = os.getloadavg()[0]
@@ -381,7 +404,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 if d
             }
             load1 = os.getloadavg()[0]
-            feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view).items()}
+            feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view, recording).items()}
             recorded = recording.finish() if recording is not None else None
             client.close()
             streams: dict[str, Any] = {}
@@ -409,6 +432,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 }
             force_source = view.force_source.detail
         finally:
+            if recording is not None:
+                recording.abandon()  # after an error before finish(): no recorder threads or folder left
             view.close()
     finally:
         demo.close()

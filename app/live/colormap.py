@@ -24,7 +24,9 @@ def _turbo_rgb() -> npt.NDArray[np.uint8]:
     """OpenCV's turbo colour map as a 256x3 RGB table (``applyColorMap`` rebuilds it on every call, and
     the live view colours three grids per tactile frame)."""
     bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(256, 1), cv2.COLORMAP_TURBO)
-    return np.ascontiguousarray(bgr.reshape(256, 3)[:, ::-1])
+    table: npt.NDArray[np.uint8] = np.ascontiguousarray(bgr.reshape(256, 3)[:, ::-1], dtype=np.uint8)
+    table.setflags(write=False)
+    return table
 
 
 def colorize_channel(channel: npt.NDArray[np.floating], lo: float, hi: float, upscale: int) -> npt.NDArray[np.uint8]:

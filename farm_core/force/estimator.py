@@ -430,13 +430,14 @@ class ForceEstimator:
             return []
         crops = self.crops(frames, raw)
         # the high-pass stages and the marker shear compare pixels with the same local brightness: once
-        shares = self.shear is not None and isinstance(self.input_transform, ContactHighPass | CellAlignedHighPass)
+        shear = self.shear  # once: a new one set meanwhile applies from the next batch
+        shares = shear is not None and isinstance(self.input_transform, ContactHighPass | CellAlignedHighPass)
         levels = [grey_levels(c) for c in crops] if shares else None
         out = self.network_u8(self._stage(crops, levels))
         g = self.normalization.unnormalize(out).astype(np.float32, copy=False)
-        if self.shear is not None:
+        if shear is not None:
             for i, crop in enumerate(crops):
-                g[i, :2] = self.shear.grids(crop, g[i, 2], levels[i] if levels is not None else None)
+                g[i, :2] = shear.grids(crop, g[i, 2], levels[i] if levels is not None else None)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
         return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 

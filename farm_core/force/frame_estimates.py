@@ -9,6 +9,10 @@ content may have changed since.
 
 Frames are told apart by identity: an entry holds its frame, so the id cannot be reused by another array
 while the entry exists.
+
+A caller that waits runs at the pace of the one computing: the live view's FEATS thread may run at a lower
+priority (``LiveViewConfig.thread_nice``), and the recorder's force stream then waits for it on the frames
+both ask for. The recorder only falls behind by what the estimator takes anyway; it queues and batches.
 """
 
 from __future__ import annotations
@@ -34,8 +38,16 @@ class _Entry(Generic[T]):
 
 
 def shareable(frame: object) -> bool:
-    """Whether a frame can be told apart by identity: a read-only numpy array."""
-    return isinstance(frame, np.ndarray) and not frame.flags.writeable
+    """Whether a frame can be told apart by identity: a read-only numpy array over read-only memory (a
+    read-only view of a writeable array can still change under it)."""
+    a: object = frame
+    if not isinstance(a, np.ndarray):
+        return False
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return True
 
 
 class FrameEstimates(Generic[T]):
@@ -73,8 +85,9 @@ class FrameEstimates(Generic[T]):
     ) -> list[T]:
         """The result for every frame: remembered, awaited from another thread, or from
         ``compute(indices)``, which gets the indices into ``frames`` of those left (in one call, so it can
-        batch them) and returns their results in that order. An exception of ``compute`` reaches every
-        caller waiting for those frames."""
+        batch them) and returns their results in that order. If the thread computing a frame another
+        caller waits for fails, the waiter computes it itself (its own frames may be fine); an exception of
+        this call's ``compute`` is raised here."""
         out: list[Future[T] | None] = [None] * len(frames)
         mine: list[tuple[int, Future[T]]] = []  # (index, the future this call resolves)
         claimed: dict[int, Future[T]] = {}  # frame id -> this call's future (a frame twice in one batch)
@@ -121,7 +134,20 @@ class FrameEstimates(Generic[T]):
                         while len(self._done) > self.capacity:
                             self._done.popitem(last=False)
                     fut.set_result(r)
-        return [f.result() for f in out if f is not None]
+        own = {i for i, _ in mine}
+        answers: dict[int, T] = {}
+        retry: list[int] = []
+        for i, waiting in enumerate(out):
+            assert waiting is not None
+            try:
+                answers[i] = waiting.result()
+            except Exception:
+                if i in own:
+                    raise
+                retry.append(i)  # another caller's computation failed: not necessarily this frame
+        if retry:
+            answers.update(zip(retry, compute(retry), strict=True))
+        return [answers[i] for i in range(len(frames))]
 
     def _drop_pending(self, frame: npt.NDArray[np.generic], fut: Future[T]) -> _Entry[T] | None:
         """Take this call's pending entry of ``frame`` (None if it is not there, e.g. after :meth:`clear`)."""

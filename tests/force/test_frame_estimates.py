@@ -78,3 +78,46 @@ def test_tags_writeable_frames_duplicates_capacity_and_errors() -> None:
     assert len(cache) == 0
     with pytest.raises(ValueError, match="capacity"):
         FrameEstimates(0)
+
+
+def test_a_read_only_view_of_changing_memory_is_not_shared() -> None:
+    base = np.zeros((4, 4), np.uint8)
+    view = base.view()
+    view.setflags(write=False)
+    cache: FrameEstimates[int] = FrameEstimates(4)
+    assert cache.get([view], "crop", lambda idx: [int(view.sum())]) == [0]
+    base[:] = 1
+    assert cache.get([view], "crop", lambda idx: [int(view.sum())]) == [16]
+    assert cache.shared == 0
+
+
+def test_a_waiter_computes_its_frame_itself_when_the_other_caller_fails() -> None:
+    """The recorder's batch failing (say, on another frame) does not fail the live view's frame."""
+    cache: FrameEstimates[int] = FrameEstimates(4)
+    frame = _frame(3)
+    started, release = threading.Event(), threading.Event()
+
+    def failing(indices: list[int]) -> list[int]:
+        started.set()
+        assert release.wait(5.0)
+        raise RuntimeError("another frame of the batch is broken")
+
+    errors: list[BaseException] = []
+
+    def owner() -> None:
+        try:
+            cache.get([frame], "crop", failing)
+        except RuntimeError as err:
+            errors.append(err)
+
+    got: list[list[int]] = []
+    first = threading.Thread(target=owner)
+    first.start()
+    assert started.wait(5.0)
+    second = threading.Thread(target=lambda: got.append(cache.get([frame], "crop", lambda idx: [30])))
+    second.start()
+    second.join(0.2)
+    release.set()
+    first.join(5.0)
+    second.join(5.0)
+    assert got == [[30]] and len(errors) == 1
