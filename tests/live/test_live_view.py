@@ -87,7 +87,8 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, r
             rig.arm.send_target(T0)
         finally:
             client.close()
-        assert all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS)
+        # the view counts an update just after queueing it, so the client may have it a moment earlier
+        _wait(lambda: all(view.stats[k].sent >= 1 for k in IMAGE_STREAMS), 5, "the view to count its updates")
         # the view's threads run at the configured nice increment below the thread that made the view
         own = {t.name: t.native_id for t in threading.enumerate() if t.name in ("live-images", "live-force")}
         assert len(own) == 2
@@ -99,7 +100,7 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, r
         force_streams = ("shear_x", "shear_y", "normal_z")
         if resend_unchanged:
             assert not any(view.stats[k].unchanged for k in force_streams)
-            assert all(view.stats[k].sent >= 5 for k in force_streams)
+            _wait(lambda: all(view.stats[k].sent >= 5 for k in force_streams), 5, "the view to count the force updates")
         else:
             assert all(view.stats[k].unchanged for k in force_streams)
         assert view.force_source.kind == "ground truth"
