@@ -248,6 +248,8 @@ def build_dataset(
                     "operator": meta.operator,
                     "steps": len(synced),
                     "sources": synced.sources,
+                    # what computed the recorded force and width (the estimator's weights and digests)
+                    "derived": meta.derived,
                 },
             )
             reports.append({"episode": meta.episode_id, "steps": n, **synced.report, "sources": synced.sources})

@@ -413,6 +413,23 @@ class DemoContext:
     gripper_closed_below_m: float = 0.03
     camera_size: tuple[int, int] = DEFAULT_CAMERA_SIZE
     task: str | None = None
+    #: what estimated the demonstrations' force while they were recorded (the episodes' ``derived.force``)
+    force_estimator: dict[str, Any] | None = None
+
+
+def force_estimator_mismatch(recorded: Mapping[str, Any] | None, used: Mapping[str, Any]) -> str | None:
+    """Why rollout forces estimated with ``used`` (:meth:`ForceEstimator.provenance`) may not compare with
+    demonstrations whose force ``recorded`` says came from other weights (None when they match or the
+    demonstrations do not say)."""
+    if not recorded or not recorded.get("weights_blake2b"):
+        return None
+    if recorded.get("weights_blake2b") == used.get("weights_blake2b"):
+        return None
+    return (
+        f"the demonstrations' force was estimated with FEATS weights {recorded.get('weights')} "
+        f"({recorded.get('weights_blake2b')}), the rollouts estimate it with {used.get('weights')} "
+        f"({used.get('weights_blake2b')}): the policy sees forces from another estimator"
+    )
 
 
 def _sync_config(d: Mapping[str, Any]) -> Any:
@@ -486,6 +503,8 @@ def demo_context(path: str | Path | None) -> DemoContext:
         if sources:
             ctx.force_source = "feats" if sources[0].get("force") == "feats" else "gt"
             ctx.width_source = "gripper" if sources[0].get("width") == "gripper" else "aruco"
+        recorded = [s.get("derived", {}).get("force") for s in ds.source_episodes if isinstance(s, dict)]
+        ctx.force_estimator = next((r for r in recorded if isinstance(r, dict)), None)
         episode_dirs = [
             Path(s["path"])
             for s in ds.source_episodes

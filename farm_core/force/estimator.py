@@ -8,6 +8,7 @@ Sign convention (FEATS): channels (shear x, shear y, normal z); normal z is nega
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import threading
@@ -103,6 +104,15 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         raise DataError(f"weights '{p}': unknown format '{p.suffix}' (use .safetensors, .pt or .pth)")
     check_state_dict(state, str(p))
     return {k: v.float() for k, v in state.items()}
+
+
+def file_digest(path: str | Path) -> str:
+    """BLAKE2b (16 bytes, hex) of a file's bytes: which weights or normalisation a result came from."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def checkpoint_config_path(weights: str | Path) -> Path:
@@ -263,6 +273,8 @@ class ForceEstimator:
         self._shear = shear
         #: the digest of the sensor reference the marker shear registers to (None: the shipped one)
         self.marker_reference_digest: str | None = None
+        #: the files the network came from (set by :meth:`load`; see :meth:`provenance`)
+        self.weights_source: dict[str, str] = {}
         self.threads = threads
         self._runner: Any = None
         self._runner_lock = threading.Lock()
@@ -348,7 +360,7 @@ class ForceEstimator:
         model = FeatsUNet()
         model.load_state_dict(state, strict=True)
         transform = load_input_transform(weights)
-        return cls(
+        est = cls(
             model,
             normalization,
             device=device,
@@ -358,6 +370,24 @@ class ForceEstimator:
             windowed=windowed,
             shear=load_marker_shear(weights),
         )
+        est.weights_source = {"weights": Path(weights).name, "weights_blake2b": file_digest(weights)}
+        if norm is not None:
+            est.weights_source |= {"normalization": Path(norm).name, "normalization_blake2b": file_digest(norm)}
+        return est
+
+    def provenance(self) -> dict[str, Any]:
+        """What the estimates come from, for an episode's metadata (JSON-ready): the weights file and its
+        digest (None for a network built in memory), the input stage, where shear comes from, and the
+        digest of the sensor's own marker reference (None: the shipped pattern)."""
+        stage = type(self.input_transform).__name__ if self.input_transform is not None else None
+        return {
+            "estimator": "FEATS",
+            "weights": None,
+            **self.weights_source,
+            "input_stage": stage,
+            "shear": "marker dots" if self.shear is not None else "network",
+            "marker_reference": self.marker_reference_digest if self.shear is not None else None,
+        }
 
     def set_marker_reference(self, nocontact: ImageU8, raw: bool = False) -> None:
         """Take the marker-dot pattern of this sensor from a frame without contact (240x320x3 uint8 RGB

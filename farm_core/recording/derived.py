@@ -48,7 +48,14 @@ def feats_force_stream(pipeline: Any | None = None, sensor: Any | None = None) -
             np.asarray(next(grids).estimate.grid_n, dtype=np.float32) if f.image is not None else None for f in frames
         ]
 
-    return DerivedStream("force", "tactile", estimate, batch_fn=estimate_batch)
+    provenance = getattr(getattr(pipe, "estimator", None), "provenance", None)
+    return DerivedStream(
+        "force",
+        "tactile",
+        estimate,
+        batch_fn=estimate_batch,
+        provenance=provenance() if callable(provenance) else {"estimator": type(pipe).__name__},
+    )
 
 
 def aruco_width_stream(config: Any) -> DerivedStream:
@@ -64,4 +71,11 @@ def aruco_width_stream(config: Any) -> DerivedStream:
         except CalibrationError:
             return None
 
-    return DerivedStream("width", "camera", measure)
+    provenance = {
+        "method": "ArUco markers",
+        "dictionary": config.dictionary,
+        "marker_ids": list(config.marker_ids),
+        "marker_size_m": float(config.marker_size_m),
+        "width_offset_m": float(config.width_offset_m),
+    }
+    return DerivedStream("width", "camera", measure, provenance=provenance)

@@ -81,6 +81,8 @@ class EpisodeMeta:
     streams: dict[str, StreamStats] = field(default_factory=dict)
     error: str | None = None
     notes: dict[str, Any] = field(default_factory=dict)
+    #: per derived stream (``force``, ``width``), what computed it (:attr:`DerivedStream.provenance`)
+    derived: dict[str, dict[str, Any]] = field(default_factory=dict)
     host: str = field(default_factory=socket.gethostname)
     pid: int = field(default_factory=os.getpid)
     mcap: str = EPISODE_MCAP

@@ -78,6 +78,9 @@ class DerivedStream:
     fn: Callable[[Any], Any]
     batch_fn: Callable[[list[Any]], list[Any]] | None = None
     max_batch: int = 8
+    #: what computes it (JSON-ready), kept in the episode's ``derived`` metadata so that a later
+    #: re-computation can tell whether it would use the same estimator
+    provenance: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -422,6 +425,7 @@ class Recorder:
             start_wall_ns=time.time_ns(),
             start_t_ns=start_t_ns,
             notes=dict(notes or {}),
+            derived={d.name: dict(d.provenance) for d in self.derived},
         )
         try:
             write_meta(folder, meta)

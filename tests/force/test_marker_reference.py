@@ -122,8 +122,16 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
     assert np.abs(own - sample.total_n[:2]).max() < 0.05 * np.hypot(*sample.total_n[:2])
     assert np.abs(own - theirs).max() > 1e-3
     # the recorder's force stream for that sensor
-    grid = feats_force_stream(sensor=sensor).fn(frame)
+    stream = feats_force_stream(sensor=sensor)
+    grid = stream.fn(frame)
     assert grid is not None and np.allclose(grid, pipe(frame).estimate.grid_n)
+    # the episode's metadata will say which weights and which marker reference computed it
+    from farm_core.force.estimator import SIM_WEIGHTS, file_digest
+
+    assert stream.provenance["weights"] == SIM_WEIGHTS.name
+    assert stream.provenance["weights_blake2b"] == file_digest(SIM_WEIGHTS)
+    assert stream.provenance["marker_reference"] == ref.digest and stream.provenance["shear"] == "marker dots"
+    assert feats_force_stream(sensor=None).provenance["marker_reference"] is None
     # the live view picks the pipeline of the frame's rig's sensor
     rig = build_rig(RigConfig(name="sim", kind="sim", sim={"realtime": True, "camera_width": 160, "camera_height": 90}))
     view = LiveView(RigOnlyRuntime(rig), LiveViewConfig(port=0, feats_weights=default_feats_weights()))

@@ -51,6 +51,10 @@ def test_record_expert_then_build_and_export(tmp_path: Path, capsys: pytest.Capt
     folder = eps / ep["episode_id"]
     meta = read_meta(folder)
     assert meta.operator == "expert" and meta.notes["seed"] == 0
+    # what measured the width is in episode.json
+    assert meta.derived["width"]["method"] == "ArUco markers" and meta.derived["width"]["marker_size_m"] > 0
+    if "force" in ep["streams"]:
+        assert meta.derived["force"]["weights"] == "sim_feats.safetensors" and meta.derived["force"]["weights_blake2b"]
     data = read_episode(folder)
     cam = data.stream(ch.TOPIC_CAMERA)
     assert cam.image(0).shape == (480, 848, 3)
@@ -79,6 +83,16 @@ def test_record_expert_then_build_and_export(tmp_path: Path, capsys: pytest.Capt
     assert rc == 0 and built["n_episodes"] == 1 and built["episodes"][0]["sources"]["width"] == "aruco"
     ds = open_dataset(tmp_path / "ds")
     assert ds.n_steps == built["n_steps"] >= 22
+    assert ds.source_episodes[0]["derived"] == meta.derived  # the dataset keeps what computed force and width
+    # an evaluation that estimates the rollouts' force with other weights says so
+    from farm_core.eval.experiment import demo_context, force_estimator_mismatch
+
+    recorded = demo_context(tmp_path / "ds").force_estimator
+    if recorded is not None:
+        assert force_estimator_mismatch(recorded, dict(recorded)) is None
+        other = {**recorded, "weights": "retrained.safetensors", "weights_blake2b": "0" * 32}
+        assert "retrained.safetensors" in str(force_estimator_mismatch(recorded, other))
+    assert force_estimator_mismatch(None, {"weights_blake2b": "x"}) is None
     rc, exported = _run(
         ["dataset", "export-lerobot", "--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "lr"), "--json"],
         capsys,

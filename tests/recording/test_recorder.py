@@ -209,6 +209,9 @@ def test_feats_force_is_estimated_while_recording(rig: Rig, tmp_path: Path) -> N
     meta = rec.save()
     assert meta.streams["force"].count == meta.streams["tactile"].count >= 3
     assert meta.streams["force"].dropped_frames == 0
+    # what computed the force is in episode.json: here a network built in memory, not a weights file
+    stored = read_meta(tmp_path / meta.episode_id).derived["force"]
+    assert stored["estimator"] == "FEATS" and stored["weights"] is None and stored["shear"] == "network"
     ep = read_episode(tmp_path / meta.episode_id)
     force = ep.stream(ch.TOPIC_FORCE)
     total = ep.stream(ch.TOPIC_FORCE_TOTAL)

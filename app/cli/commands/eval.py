@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -126,8 +126,11 @@ class SimEvalEnv:
         self.env.close()
 
 
-def _feats_grid_fn() -> Callable[[np.ndarray], np.ndarray]:
+def _feats_grid_fn(recorded: Mapping[str, Any] | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """Tactile image -> FEATS grid for the rollouts; warns when ``recorded`` (the demonstrations' force
+    estimator, :attr:`DemoContext.force_estimator`) names other weights."""
     from farm_core.devices.samples import TactileFrame
+    from farm_core.eval.experiment import force_estimator_mismatch
 
     try:
         from farm_core.force.pipeline import TactileForcePipeline
@@ -138,6 +141,9 @@ def _feats_grid_fn() -> Callable[[np.ndarray], np.ndarray]:
             f"the dataset's force came from FEATS but the estimator is unavailable ({err}): install its weights or "
             "pass --force-source gt"
         ) from err
+    mismatch = force_estimator_mismatch(recorded, pipe.estimator.provenance())
+    if mismatch is not None:
+        log.warning("%s", mismatch)
 
     def grid(image: np.ndarray) -> np.ndarray:
         return np.asarray(pipe(TactileFrame(t_ns=0, image=image)).estimate.grid_n, dtype=np.float64)
@@ -230,7 +236,7 @@ def evaluate_checkpoint(
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     policy = load_policy(info.path, device=dev)
     # demonstrations measured with FEATS: the rollouts' forces are FEATS estimates too (one pass per frame)
-    feats = MemoGrid(_feats_grid_fn()) if obs_cfg.force_source == "feats" else None
+    feats = MemoGrid(_feats_grid_fn(ctx.force_estimator)) if obs_cfg.force_source == "feats" else None
     factory, facts = make_env_factory(
         task, info.variant, obs_cfg, ctx.dt_s, tactile_image=obs_cfg.needs_tactile_image or feats is not None
     )
@@ -557,7 +563,9 @@ def run_checkpoint_episode(env: Any, checkpoint: str | Path, seed: int) -> dict[
     adapter = PolicyObservationAdapter(
         obs_cfg,
         aruco=env.world.aruco_width_config(w, h) if obs_cfg.width_source == "aruco" else None,
-        feats_grid=_feats_grid_fn() if obs_cfg.needs_grid and obs_cfg.force_source == "feats" else None,
+        feats_grid=_feats_grid_fn(ctx.force_estimator)
+        if obs_cfg.needs_grid and obs_cfg.force_source == "feats"
+        else None,
     )
     wm = env.gripper.width_map
     ctrl = env.controller
