@@ -50,7 +50,7 @@ class ArucoWidthConfig:
     refine_corners: bool = True
 
     def __post_init__(self) -> None:
-        if self.marker_size_m <= 0:
+        if not self.marker_size_m > 0:  # also NaN
             raise CalibrationError("ArUco width: marker_size_m must be > 0 (measure the black square)")
         if not hasattr(cv2.aruco, self.dictionary):
             raise CalibrationError(f"ArUco width: unknown dictionary '{self.dictionary}' (e.g. DICT_4X4_50)")

@@ -25,6 +25,7 @@ them all; re-running with the same profile skips finished stages, redoes an unfi
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -417,13 +418,37 @@ class DemoContext:
     force_estimator: dict[str, Any] | None = None
 
 
+#: the digests that together say which estimator made a force (weights, their config, a normalisation file)
+FORCE_ESTIMATOR_DIGESTS = ("weights_blake2b", "config_blake2b", "normalization_blake2b")
+
+
+def _recorded_force_estimator(derived: object, seen: dict[tuple[Any, ...], dict[str, Any]]) -> None:
+    """Collect an episode's ``derived.force`` by its digests (old episodes have none)."""
+    force = derived.get("force") if isinstance(derived, dict) else None
+    if isinstance(force, dict):
+        seen.setdefault(tuple(force.get(k) for k in FORCE_ESTIMATOR_DIGESTS), force)
+
+
+def _one_force_estimator(seen: dict[tuple[Any, ...], dict[str, Any]], where: Path) -> dict[str, Any] | None:
+    """The first recorded estimator; a warning when the episodes name more than one."""
+    if len(seen) > 1:
+        names = sorted({str(f.get("weights")) for f in seen.values()})
+        log.warning(
+            "the demonstrations under %s had their force estimated by %d estimators (%s)",
+            where,
+            len(seen),
+            ", ".join(names),
+        )
+    return next(iter(seen.values()), None)
+
+
 def force_estimator_mismatch(recorded: Mapping[str, Any] | None, used: Mapping[str, Any]) -> str | None:
     """Why rollout forces estimated with ``used`` (:meth:`ForceEstimator.provenance`) may not compare with
     demonstrations whose force ``recorded`` says came from other weights (None when they match or the
     demonstrations do not say)."""
     if not recorded or not recorded.get("weights_blake2b"):
         return None
-    if recorded.get("weights_blake2b") == used.get("weights_blake2b"):
+    if all(recorded.get(k) == used.get(k) for k in FORCE_ESTIMATOR_DIGESTS):
         return None
     return (
         f"the demonstrations' force was estimated with FEATS weights {recorded.get('weights')} "
@@ -503,8 +528,11 @@ def demo_context(path: str | Path | None) -> DemoContext:
         if sources:
             ctx.force_source = "feats" if sources[0].get("force") == "feats" else "gt"
             ctx.width_source = "gripper" if sources[0].get("width") == "gripper" else "aruco"
-        recorded = [s.get("derived", {}).get("force") for s in ds.source_episodes if isinstance(s, dict)]
-        ctx.force_estimator = next((r for r in recorded if isinstance(r, dict)), None)
+        seen: dict[tuple[Any, ...], dict[str, Any]] = {}
+        for s in ds.source_episodes:
+            if isinstance(s, dict):
+                _recorded_force_estimator(s.get("derived"), seen)
+        ctx.force_estimator = _one_force_estimator(seen, p)
         episode_dirs = [
             Path(s["path"])
             for s in ds.source_episodes
@@ -541,6 +569,13 @@ def demo_context(path: str | Path | None) -> DemoContext:
     size = _camera_size(folders[0])
     if size is not None:
         ctx.camera_size = size
+    from farm_core.recording.episode import read_meta
+
+    seen_estimators: dict[tuple[Any, ...], dict[str, Any]] = {}
+    for folder in folders:
+        with contextlib.suppress(FarmError, OSError, ValueError):
+            _recorded_force_estimator(read_meta(folder).derived, seen_estimators)
+    ctx.force_estimator = _one_force_estimator(seen_estimators, p)
     ctx.forces, problems = _synced_forces(folders, SyncConfig())
     if not ctx.forces:
         ctx.reason = f"no force in the episodes under {p}: {'; '.join(problems)}"

@@ -370,19 +370,25 @@ class ForceEstimator:
             windowed=windowed,
             shear=load_marker_shear(weights),
         )
-        est.weights_source = {"weights": Path(weights).name, "weights_blake2b": file_digest(weights)}
+        source = {"weights": Path(weights).name, "weights_blake2b": file_digest(weights)}
+        cfg_path = checkpoint_config_path(weights)
+        if cfg_path.is_file():  # normalisation, input stage and shear gain live there (calibrate-shear edits it)
+            source |= {"config": cfg_path.name, "config_blake2b": file_digest(cfg_path)}
         if norm is not None:
-            est.weights_source |= {"normalization": Path(norm).name, "normalization_blake2b": file_digest(norm)}
+            source |= {"normalization": Path(norm).name, "normalization_blake2b": file_digest(norm)}
+        est.weights_source = source
         return est
 
     def provenance(self) -> dict[str, Any]:
         """What the estimates come from, for an episode's metadata (JSON-ready): the weights file and its
-        digest (None for a network built in memory), the input stage, where shear comes from, and the
-        digest of the sensor's own marker reference (None: the shipped pattern)."""
+        digest (None for a network built in memory), its config JSON's (normalisation, input stage, shear
+        gain) and a separate normalisation file's when one was given, the input stage, where shear comes
+        from, and the digest of the sensor's own marker reference (None: the shipped pattern)."""
         stage = type(self.input_transform).__name__ if self.input_transform is not None else None
         return {
             "estimator": "FEATS",
             "weights": None,
+            "weights_blake2b": None,
             **self.weights_source,
             "input_stage": stage,
             "shear": "marker dots" if self.shear is not None else "network",

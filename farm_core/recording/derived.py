@@ -74,7 +74,7 @@ def aruco_width_stream(config: Any) -> DerivedStream:
     provenance = {
         "method": "ArUco markers",
         "dictionary": config.dictionary,
-        "marker_ids": list(config.marker_ids),
+        "marker_ids": [int(i) for i in config.marker_ids],
         "marker_size_m": float(config.marker_size_m),
         "width_offset_m": float(config.width_offset_m),
     }

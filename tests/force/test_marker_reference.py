@@ -130,6 +130,7 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
 
     assert stream.provenance["weights"] == SIM_WEIGHTS.name
     assert stream.provenance["weights_blake2b"] == file_digest(SIM_WEIGHTS)
+    assert stream.provenance["config_blake2b"] == file_digest(SIM_WEIGHTS.with_suffix(".json"))
     assert stream.provenance["marker_reference"] == ref.digest and stream.provenance["shear"] == "marker dots"
     assert feats_force_stream(sensor=None).provenance["marker_reference"] is None
     # the live view picks the pipeline of the frame's rig's sensor

@@ -126,6 +126,10 @@ class SimEvalEnv:
         self.env.close()
 
 
+#: the estimator mismatches already logged by this process
+_WARNED: set[str] = set()
+
+
 def _feats_grid_fn(recorded: Mapping[str, Any] | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """Tactile image -> FEATS grid for the rollouts; warns when ``recorded`` (the demonstrations' force
     estimator, :attr:`DemoContext.force_estimator`) names other weights."""
@@ -142,7 +146,8 @@ def _feats_grid_fn(recorded: Mapping[str, Any] | None = None) -> Callable[[np.nd
             "pass --force-source gt"
         ) from err
     mismatch = force_estimator_mismatch(recorded, pipe.estimator.provenance())
-    if mismatch is not None:
+    if mismatch is not None and mismatch not in _WARNED:  # once, not at every episode of a run
+        _WARNED.add(mismatch)
         log.warning("%s", mismatch)
 
     def grid(image: np.ndarray) -> np.ndarray:
