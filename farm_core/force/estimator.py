@@ -482,7 +482,7 @@ class ForceEstimator:
         return self.estimate_batch([frame], raw=raw)[0]
 
 
-_SHARED: dict[tuple[str, float, str | None, str, int | None, str | None], ForceEstimator] = {}
+_SHARED: dict[tuple[str, float, float, str | None, str, int | None, str | None], ForceEstimator] = {}
 _SHARED_LOCK = threading.Lock()
 
 
@@ -493,7 +493,8 @@ def shared_estimator(
     threads: int | None = None,
     marker_reference: MarkerReference | None = None,
 ) -> ForceEstimator:
-    """The process's one CPU estimator for these weights (and their modification time), normalisation,
+    """The process's one CPU estimator for these weights (and the modification times of them and their
+    config JSON, which ``farm force calibrate-shear`` rewrites), normalisation,
     backend, threads and sensor, loaded and warmed up on first use. ``marker_reference``: the sensor's own
     no-contact pattern (:attr:`~farm_core.devices.interfaces.TactileSensor.marker_reference`), which the
     marker shear then registers to (ignored by weights that read shear from the network).
@@ -508,7 +509,9 @@ def shared_estimator(
     # weights that read shear from the network ignore a reference: one estimator for every sensor
     reference = marker_reference if marker_reference is not None and load_marker_shear(p) is not None else None
     digest = reference.digest if reference is not None else None
-    key = (str(p), mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads, digest)
+    cfg = checkpoint_config_path(p)
+    cfg_mtime = cfg.stat().st_mtime if cfg.is_file() else -1.0
+    key = (str(p), mtime, cfg_mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads, digest)
     with _SHARED_LOCK:
         est = _SHARED.get(key)
         if est is None:

@@ -65,6 +65,9 @@ def test_smoke_policy_completes_rollouts_on_each_task(
     assert d["w1_n"] is not None  # the synthetic training dataset has force in its state
     saved = json.loads((tmp_path / "evaluation.json").read_text())
     assert saved["outcomes"] == d["outcomes"]
+    # the synthetic demonstrations' force is the simulator's: no estimator on either side
+    assert saved["rollout_force"] == "pad (ground truth)" and saved["rollout_force_estimator"] is None
+    assert "demos_force_estimator" in saved
     for i in range(2):
         assert (tmp_path / "rollouts" / f"rollout_{i:03d}.json").is_file()
         assert (tmp_path / "rollouts" / f"rollout_{i:03d}.png").stat().st_size > 0

@@ -200,3 +200,27 @@ def test_a_shared_frame_is_estimated_once(estimator: ForceEstimator) -> None:
     est.estimate(frame.image)
     assert len(passes) == n + 2
     assert est.frames_shared >= 3 and est.frames_computed == sum(passes)
+
+
+def test_a_recalibrated_config_gives_a_new_shared_estimator(tmp_path: Path) -> None:
+    """`farm force calibrate-shear` rewrites the checkpoint's JSON only: the process's shared estimator for
+    those weights is built again from it, and its provenance names the new config."""
+    import shutil
+
+    from farm_core.force.estimator import shared_estimator
+
+    weights = tmp_path / SIM_WEIGHTS.name
+    shutil.copy(SIM_WEIGHTS, weights)
+    shutil.copy(SIM_WEIGHTS.with_suffix(".json"), weights.with_suffix(".json"))
+    first = shared_estimator(weights, threads=1)
+    assert shared_estimator(weights, threads=1) is first
+    cfg = json.loads(weights.with_suffix(".json").read_text())
+    cfg["marker_shear"]["gain_n_per_px3"] *= 2.0
+    weights.with_suffix(".json").write_text(json.dumps(cfg))
+    st = weights.with_suffix(".json").stat()
+    os.utime(weights.with_suffix(".json"), ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    second = shared_estimator(weights, threads=1)
+    assert second is not first and second.shear is not None and first.shear is not None
+    assert second.shear.gain_n_per_px3 == pytest.approx(2.0 * first.shear.gain_n_per_px3)
+    assert second.provenance()["config_blake2b"] != first.provenance()["config_blake2b"]
+    assert second.provenance()["weights_blake2b"] == first.provenance()["weights_blake2b"]

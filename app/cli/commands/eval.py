@@ -126,6 +126,13 @@ class SimEvalEnv:
         self.env.close()
 
 
+def _rollout_force_estimator() -> dict[str, Any]:
+    """The provenance of the estimator :func:`_feats_grid_fn` uses (the process's shared one)."""
+    from farm_core.force.pipeline import TactileForcePipeline
+
+    return dict(TactileForcePipeline().estimator.provenance())
+
+
 #: the estimator mismatches already logged by this process
 _WARNED: set[str] = set()
 
@@ -297,6 +304,9 @@ def evaluate_checkpoint(
             "mode": mode,
             **({"runner": runner_stats} if mode == "runner" else {}),
             "rollout_force": "feats" if feats is not None else "pad (ground truth)",
+            # which estimator made the demonstrations' force, and which the rollouts' (when FEATS)
+            "demos_force_estimator": ctx.force_estimator,
+            "rollout_force_estimator": _rollout_force_estimator() if feats is not None else None,
             "aruco_misses": adapter.aruco_misses,
             "wall_s": round(time.perf_counter() - t0, 3),
         }
