@@ -94,8 +94,8 @@ class FrameEstimates(Generic[T]):
         with self._lock:
             generation = self._generation
             for i, f in enumerate(frames):
-                key = id(f)
-                if shareable(f):
+                key, share = id(f), shareable(f)
+                if share:
                     if key in claimed:
                         out[i] = claimed[key]
                         continue
@@ -107,7 +107,7 @@ class FrameEstimates(Generic[T]):
                         self.shared += 1
                         continue
                 fut: Future[T] = Future()
-                if shareable(f):
+                if share:
                     self._pending[key] = _Entry(f, tag, fut)
                     claimed[key] = fut
                 out[i] = fut

@@ -9,21 +9,19 @@ from app.bench import stream as stream_bench
 from app.live.view import IMAGE_STREAMS
 
 
+def _args(**overrides: object) -> argparse.Namespace:
+    """The bench's own command-line defaults, shortened and with a small camera, then ``overrides``."""
+    parser = argparse.ArgumentParser()
+    stream_bench.add_arguments(parser)
+    args = parser.parse_args([])
+    short = {"seconds": 2.0, "baseline_seconds": 1.0, "warmup_seconds": 1.0, "camera_width": 212, "camera_height": 120}
+    for key, value in {**short, **overrides}.items():
+        setattr(args, key, value)
+    return args
+
+
 def test_stream_bench_reports_every_stream_with_its_rates() -> None:
-    args = argparse.Namespace(
-        seconds=2.0,
-        baseline_seconds=1.0,
-        warmup_seconds=1.0,
-        port=0,
-        task="grape",
-        camera_width=212,
-        camera_height=120,
-        no_feats=True,
-        feats_threads=1,
-        resend_unchanged=True,
-        thread_nice=0,
-        record=False,
-    )
+    args = _args(no_feats=True, feats_threads=1, resend_unchanged=True, thread_nice=0)
     res = stream_bench.run(args)
     assert res["resend_unchanged"] is True and res["thread_nice"] == 0
     assert set(res["streams"]) == set(IMAGE_STREAMS)
@@ -46,20 +44,7 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
 def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
     """Watching while recording: the recorder's FEATS force stream and the live view read the same tactile
     frames, and the second to ask gets the first one's estimate (no second forward pass)."""
-    args = argparse.Namespace(
-        seconds=3.0,
-        baseline_seconds=1.0,
-        warmup_seconds=1.0,
-        port=0,
-        task="grape",
-        camera_width=212,
-        camera_height=120,
-        no_feats=False,
-        feats_threads=None,
-        resend_unchanged=False,
-        thread_nice=None,
-        record=True,
-    )
+    args = _args(seconds=3.0, record=True)
     res = stream_bench.run(args)
     assert res["force_source"].startswith("FEATS estimate")
     rec = res["recording"]
