@@ -220,14 +220,20 @@ def randomized_appearance(base: Appearance, rng: np.random.Generator) -> Appeara
     )
 
 
+#: the common gain of all the sensor's lights in a randomised look, and each light's and channel's own
+#: factor on top; an image does not show the common gain (see :mod:`sim.tactile.force_floor`)
+LIGHT_GAIN_RANGE = (0.9, 1.1)
+LIGHT_CHANNEL_GAIN_RANGE = (0.92, 1.08)
+
+
 def _randomized_lights(lights: tuple[Light, ...], rng: np.random.Generator) -> tuple[Light, ...]:
-    g = rng.uniform(0.9, 1.1)
+    g = rng.uniform(*LIGHT_GAIN_RANGE)
     return tuple(
         replace(
             lt,
             azimuth_deg=lt.azimuth_deg + rng.uniform(-8, 8),
             elevation_deg=lt.elevation_deg + rng.uniform(-3, 3),
-            rgb=tuple(float(c * g * rng.uniform(0.92, 1.08)) for c in lt.rgb),  # type: ignore[arg-type]
+            rgb=tuple(float(c * g * rng.uniform(*LIGHT_CHANNEL_GAIN_RANGE)) for c in lt.rgb),  # type: ignore[arg-type]
         )
         for lt in lights
     )

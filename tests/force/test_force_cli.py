@@ -81,6 +81,7 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     assert res["marker_shear"].startswith(("fitted on 10", "not fitted"))  # two steps may not see a press yet
     assert res["steps_done"] == 2 and "fz_mae_n" in res["heldout"] and "cell_rmse_n" in res["heldout"]
     assert res["heldout_nominal"]["appearance"] == "nominal" and res["heldout_nominal"]["samples"] == 2
+    assert res["heldout"]["fz_mae_floor_n"] >= 0 and 0 < res["heldout"]["fz_mae_floor_fraction"] < 0.1
     cfg = json.loads((tmp_path / "sim_feats.json").read_text())
     assert set(cfg["normalization"]) == {"grid_x", "grid_y", "grid_z"}
     assert set(cfg["input_transform"]) == {"cell_aligned_highpass"}  # the default stage, as shipped
@@ -90,10 +91,11 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     args = ["force", "train", "--init", str(tmp_path / "sim_feats.safetensors"), "--out", str(more)]
     args += ["--samples", "4", "--steps", "1", "--batch-size", "2", "--eval-samples", "2", "--time-limit-s", "0"]
     args += ["--shear-samples", "10"]
-    args += ["--channel-weights", "0.02", "0.02", "1", "--total-weight", "1"]
+    args += ["--channel-weights", "0.02", "0.02", "1", "--total-weight", "1", "--fresh-per-step", "2"]
     assert main([*args, "--json"]) == 0
     chained = json.loads((more / "sim_feats.json").read_text())["training"]
     assert chained["config"]["channel_weights"] == [0.02, 0.02, 1.0] and chained["config"]["total_weight"] == 1.0
+    assert chained["config"]["fresh_per_step"] == 2
     assert chained["init"] == str(tmp_path / "sim_feats.safetensors")
     assert chained["init_training"]["steps_done"] == 2 and "fz_mae_n" in chained["init_heldout"]
     assert json.loads((more / "sim_feats.json").read_text())["input_transform"] == cfg["input_transform"]
@@ -105,6 +107,30 @@ def test_train_refuses_a_position_code_without_the_highpass_stage(
     rc = main(["force", "train", "--out", str(tmp_path), "--position-code", "40", "--json"])
     assert rc == 2 and "--input-stage highpass" in capsys.readouterr().err
     assert not (tmp_path / "sim_feats.safetensors").exists()
+
+
+def test_train_refuses_more_fresh_samples_per_step_than_the_batch(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["force", "train", "--out", str(tmp_path), "--batch-size", "4", "--fresh-per-step", "5", "--json"])
+    assert rc == 2 and "--fresh-per-step" in capsys.readouterr().err
+    assert not (tmp_path / "sim_feats.safetensors").exists()
+
+
+def test_evaluate_reports_the_errors_and_their_floor(capsys: pytest.CaptureFixture[str]) -> None:
+    """Held-out errors of the shipped weights on fresh samples; the floor is lower for the rig's own look,
+    where the lights' gain is known."""
+    floors = {}
+    for look in ("randomised", "nominal"):
+        rc = main(["force", "evaluate", "--samples", "4", "--seed", "77", "--look", look, "--json"])
+        assert rc == 0
+        res = _last_json(capsys.readouterr().out)
+        assert res["samples"] == 4 and res["appearance"] == look and res["weights"] == str(SIM_WEIGHTS)
+        assert res["fz_mae_n"] >= 0 and set(res["cell_rmse_n"]) == {"shear_x", "shear_y", "normal_z"}
+        floors[look] = res["fz_mae_floor_fraction"]
+    assert 0 < floors["nominal"] < floors["randomised"]
+    assert main(["force", "evaluate", "--samples", "0", "--json"]) == 2
+    assert "--samples" in capsys.readouterr().err
 
 
 def test_train_refuses_channel_weights_that_weigh_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

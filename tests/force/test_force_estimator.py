@@ -60,7 +60,11 @@ def test_shipped_weights_reproduce_their_recorded_heldout_error(heldout_errors: 
     assert float(heldout_errors.mean()) <= 1.5 * recorded + 0.2, (heldout_errors.mean(), recorded)
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped sim-trained weights (80 + 90 min CPU) reach ~0.7 N, not 0.3 N")
+@pytest.mark.xfail(
+    strict=True,
+    reason="the shipped sim-trained weights (CPU runs) reach ~0.7 N; and on the randomised looks no estimator can"
+    " reach 0.3 N: the unseen light gain and stiffness set a floor of ~0.34 N (sim/tactile/force_floor.py)",
+)
 def test_shipped_weights_meet_the_target(heldout_errors: np.ndarray) -> None:
     assert float(heldout_errors.mean()) <= TARGET_FZ_MAE_N
 

@@ -8,6 +8,9 @@
   and report held-out errors. ``--init`` continues from given weights (the JSON keeps the chain);
   ``--channel-weights SX SY NZ`` and ``--total-weight`` weigh the loss's channels and totals. The shipped
   ``farm_core/force/weights/sim_feats.*`` and the commands that made them are in the README.
+* ``farm force evaluate [--weights PATH --samples N --seed S --look randomised|nominal] --json``: held-out
+  errors of weights on fresh simulated pairs, with the floor of the normal-force error that the generator's
+  unseen stiffness and light gain set (:mod:`sim.tactile.force_floor`).
 * ``farm force calibrate-shear --weights PATH [--samples N --seed S] --json``: fit the gain of the
   marker-motion shear (:mod:`farm_core.force.marker_shear`) of weights whose input stage hides the marker
   dots, on simulated presses with the simulated sensor's dot pattern as reference; store it in the weights'
@@ -70,6 +73,13 @@ def register(sub: Any) -> None:
     tr.add_argument("--out", required=True, help="output folder for sim_feats.safetensors and sim_feats.json")
     tr.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="distinct simulated training samples")
     tr.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps")
+    tr.add_argument(
+        "--fresh-per-step",
+        type=int,
+        default=None,
+        help="newly drawn samples per step until --samples were drawn, the rest of the batch replayed"
+        " (default: TrainConfig's; --batch-size: every step all new data)",
+    )
     tr.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
     tr.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
     tr.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch CPU threads")
@@ -112,6 +122,20 @@ def register(sub: Any) -> None:
     )
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
+
+    ev = fsub.add_parser("evaluate", help="held-out errors of weights on simulated tactile data, and their floor")
+    ev.add_argument("--weights", default=None, help="weights (.safetensors with its JSON, or FEATS); default: shipped")
+    ev.add_argument("--norm", default=None, help="normalisation (FEATS .npy or JSON); default: next to weights")
+    ev.add_argument("--samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    ev.add_argument("--seed", type=int, default=EVAL_SEED, help="generator seed (default: the training's held-out)")
+    ev.add_argument(
+        "--look",
+        choices=("randomised", "nominal"),
+        default="randomised",
+        help="randomised sensor looks (as in training) or the simulated rig's own",
+    )
+    ev.add_argument("--json", action="store_true", help="print one JSON object on standard output")
+    ev.set_defaults(handler=_evaluate)
 
     cs = fsub.add_parser("calibrate-shear", help="fit the marker-motion shear of sim-trained weights")
     cs.add_argument("--weights", required=True, help="weights (.safetensors with its JSON config, updated in place)")
@@ -174,6 +198,20 @@ def _draw_fn(seed: int, transform: Any = None, nominal: bool = False) -> Any:
     return draw
 
 
+def fz_floor(grids: npt.NDArray[np.float64], nominal: bool) -> dict[str, float]:
+    """The normal-force error floor of held-out samples with ground-truth ``grids`` (N x 3 x 24 x 32, N per
+    cell): what no estimator can beat because the frame does not show the gel's stiffness or the lights'
+    gain (:mod:`sim.tactile.force_floor`), in N and as a fraction of the mean ``|fz|``."""
+    from sim.tactile.dataset import DatasetConfig
+    from sim.tactile.force_floor import fz_mae_floor_n, relative_floor
+
+    config = DatasetConfig(randomize_appearance=not nominal)
+    return {
+        "fz_mae_floor_n": fz_mae_floor_n(grids[:, 2].sum(axis=(1, 2)), config),
+        "fz_mae_floor_fraction": relative_floor(config),
+    }
+
+
 def heldout_nominal(estimator: Any, samples: int) -> dict[str, Any]:
     """Held-out errors (:func:`farm_core.force.training.evaluate`) on ``samples`` pairs rendered with the
     simulated rig's own sensor look, the appearance its tactile sensor produces (the training and the
@@ -182,7 +220,27 @@ def heldout_nominal(estimator: Any, samples: int) -> dict[str, Any]:
 
     progress(f"force train: evaluating on {samples} held-out samples with the simulated rig's sensor look")
     images, grids = _draw_fn(EVAL_SEED, nominal=True)(samples)
-    return evaluate(estimator, images, grids) | {"seed": EVAL_SEED, "appearance": "nominal"}
+    floor = fz_floor(grids, nominal=True)
+    return evaluate(estimator, images, grids) | floor | {"seed": EVAL_SEED, "appearance": "nominal"}
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
+    from farm_core.force.training import evaluate
+
+    if args.samples < 1:
+        raise ConfigurationError("--samples must be >= 1")
+    weights = args.weights or SIM_WEIGHTS
+    estimator = ForceEstimator.load(weights, args.norm)
+    nominal = args.look == "nominal"
+    progress(f"force evaluate: {args.samples} simulated samples (seed {args.seed}, {args.look} sensor look)")
+    images, grids = _draw_fn(args.seed, nominal=nominal)(args.samples)
+    metrics = evaluate(estimator, images, grids)
+    emit(
+        {"weights": str(weights), "seed": args.seed, "appearance": args.look} | metrics | fz_floor(grids, nominal),
+        args.json,
+    )
+    return 0
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -222,6 +280,10 @@ def _train(args: argparse.Namespace) -> int:
         if any(w < 0 for w in args.channel_weights) or not any(w > 0 for w in args.channel_weights):
             raise ConfigurationError("--channel-weights takes 3 non-negative numbers, not all 0")
         extra_cfg["channel_weights"] = tuple(args.channel_weights)
+    if args.fresh_per_step is not None:
+        if not 0 <= args.fresh_per_step <= args.batch_size:
+            raise ConfigurationError("--fresh-per-step must be between 0 and --batch-size")
+        extra_cfg["fresh_per_step"] = args.fresh_per_step
     if args.total_weight is not None:
         if args.total_weight < 0:
             raise ConfigurationError("--total-weight must be >= 0")
@@ -280,7 +342,9 @@ def _train(args: argparse.Namespace) -> int:
     stored = ForceEstimator.load(path)
     metrics = evaluate(stored, ev_imgs, ev_grids)
     data = json.loads(cfg_path.read_text())
-    data["heldout"] = metrics | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
+    data["heldout"] = (
+        metrics | fz_floor(ev_grids, nominal=False) | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
+    )
     data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
     cfg_path.write_text(json.dumps(data, indent=2) + "\n")
     emit(
@@ -290,7 +354,7 @@ def _train(args: argparse.Namespace) -> int:
             "steps_done": history["steps_done"],
             "samples_drawn": history["samples_drawn"],
             "train_seconds": round(history["train_seconds"], 1),
-            "heldout": metrics,
+            "heldout": data["heldout"],
             "heldout_nominal": data["heldout_nominal"],
             "marker_shear": shear_note,
         },
