@@ -22,6 +22,11 @@ pytestmark = pytest.mark.browser
 EXPECT_TIMEOUT_MS = 20_000
 
 
+#: how long the by-hand flow's steps that build or tear down a task world, or wait on the embedded view's
+#: renderer, may take on a loaded 2-core host (the suite's default wait is 20 s)
+SLOW_UNDER_LOAD_MS = 180_000
+
+
 def shot(page: Page, path: Path) -> None:
     """A screenshot through CDP (Playwright's own waits for web fonts the viser page may never get)."""
     cdp = page.context.new_cdp_session(page)
@@ -126,7 +131,9 @@ def test_by_hand_keys_discard_redo_and_stop(page: Page, served: Served, shots: P
     # dashboard the way an operator does, and see the page say that its keys are active
     viser = page.frame_locator("[data-testid=record-viser-frame]")
     expect(viser.locator("canvas").first).to_be_attached(timeout=120_000)
-    page.get_by_test_id("record-viser-frame").click()  # into the view: the page's keys are off, and it says so
+    # into the view: the page's keys are off, and it says so (the click waits on the view's renderer to
+    # hit-test it, which under a heavily loaded host took over a minute)
+    page.get_by_test_id("record-viser-frame").click(timeout=SLOW_UNDER_LOAD_MS)
     expect(page.get_by_test_id("record-keys")).to_contain_text("keys go to the live view")
     page.get_by_test_id("record-keys").click()
     expect(page.get_by_test_id("record-keys")).to_contain_text("active")
@@ -134,11 +141,14 @@ def test_by_hand_keys_discard_redo_and_stop(page: Page, served: Served, shots: P
     # is in flight is ignored, so one press never runs two commands)
     expect(page.get_by_test_id("episode-discard")).to_be_enabled()
     page.keyboard.press("ArrowLeft")  # discard and redo
-    expect(page.get_by_test_id("record-status")).to_contain_text(f"recording episode #{first + 1}")
+    # discarding stops the recorder and starts the next episode's world and recorder: slow under load
+    expect(page.get_by_test_id("record-status")).to_contain_text(
+        f"recording episode #{first + 1}", timeout=SLOW_UNDER_LOAD_MS
+    )
     _expect_ok(page, "discard and redo with the left-arrow key", "record-error")
     expect(page.get_by_test_id("episode-stop")).to_be_enabled()
     page.keyboard.press("Escape")  # stop: kept, marked incomplete
-    expect(page.get_by_test_id("rig-state")).to_have_text("idle")
+    expect(page.get_by_test_id("rig-state")).to_have_text("idle", timeout=SLOW_UNDER_LOAD_MS)
     expect(page.get_by_test_id("record-status")).to_contain_text(f"episode #{first + 1} incomplete")
     _expect_ok(page, "stop with Escape", "record-error")
     page.get_by_test_id("operator").select_option("expert")
