@@ -20,6 +20,8 @@ a lower bound of the floor the generator sets.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import numpy.typing as npt
 
@@ -44,6 +46,7 @@ def unseen_force_scales(config: DatasetConfig, n: int, seed: int = FLOOR_SEED) -
     return np.asarray(g / k, np.float64)
 
 
+@lru_cache(maxsize=16)  # a fixed number per (frozen) config: train and evaluate ask twice
 def relative_floor(config: DatasetConfig, draws: int = FLOOR_DRAWS, seed: int = FLOOR_SEED) -> float:
     """``min_c E|c s - 1|`` over the unseen scale ``s``: the floor of the normal-force error as a fraction
     of ``|fz|``. The best ``c`` is the median of ``1 / s`` weighted by ``s`` (``E|c s - 1| = E[s |c - 1/s|]``)."""

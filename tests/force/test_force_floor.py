@@ -31,8 +31,13 @@ def _sphere_press(radius_m: float, footprint_m: float, light_gain: float) -> tup
     return GelSightRenderer(default_appearance(), replace(base, lights=lights)).render(depth), fz
 
 
+@pytest.fixture(scope="module")
+def estimator() -> ForceEstimator:
+    return ForceEstimator.load(SIM_WEIGHTS)
+
+
 @pytest.mark.parametrize("gain", LIGHT_GAIN_RANGE)
-def test_the_light_gain_does_not_show_in_the_frame(gain: float) -> None:
+def test_the_light_gain_does_not_show_in_the_frame(gain: float, estimator: ForceEstimator) -> None:
     """A sphere under brighter lights renders the frame of a flatter sphere pressed deeper, to within a
     grey level, while the forces differ by the gain: no estimator can tell them apart."""
     radius, footprint = 8e-3, 3e-3
@@ -40,7 +45,6 @@ def test_the_light_gain_does_not_show_in_the_frame(gain: float) -> None:
     other, fz_other = _sphere_press(radius / gain, footprint, 1.0)
     assert np.abs(lit.astype(int) - other.astype(int)).max() <= 1
     assert fz_other / fz_lit == pytest.approx(gain, rel=0.01)
-    estimator = ForceEstimator.load(SIM_WEIGHTS)
     a, b = estimator.estimate_batch([lit, other])
     assert a.fz_n == pytest.approx(b.fz_n, rel=0.03)
 
