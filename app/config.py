@@ -26,6 +26,10 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="address the API binds (loopback unless told otherwise)")
     port: int = Field(default=8000, ge=0, le=65535, description="API port")
     viser_port: int = Field(default=8080, ge=0, le=65535, description="port of the viser live view")
+    live_resend_unchanged: bool = Field(
+        default=True,
+        description="the live view sends every sample's image, also one equal to the last (LiveViewConfig)",
+    )
     rig: str = Field(default="sim", description="'sim' for the simulated rig, or a path to a rig TOML file")
     redis_url: str | None = Field(default=None, description="optional Redis for cross-process event fan-out")
     dashboard_dir: Path = Field(default=DEFAULT_DASHBOARD_DIR, description="built dashboard served at / when present")

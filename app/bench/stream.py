@@ -2,21 +2,22 @@
 
 A task's scripted expert demonstrates in simulation, paced to real time (:class:`ExpertDemo`: the scene a
 person watches while recording, so every stream changes); one websocket client speaking viser's wire
-protocol (:func:`decode_frame`) counts the image updates it receives per stream. The view sends an image
-only when it differs from the last one, so a stream's fps is bounded by what the rig produces
-(``produced_fps``, the simulator's camera and tactile rates) and by how often its image changes
-(``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``: received + unchanged);
-with ``--resend-unchanged`` (``LiveViewConfig.resend_unchanged``) it sends every sample's image.
-The targets are checked on ``fps``, the images actually received (``targets``), and also on what the
-client shows (``targets_on_current_images``: ``current_fps``, and the latency of the images that were sent).
-``delivered_fraction`` is ``fps`` over the rate its source produced: the tactile sensor runs at 25 Hz, so its
-streams meet ``fps >= 25`` only when every frame arrives and the window's rounding falls the right way.
+protocol (:func:`decode_frame`) records the image updates it receives per stream, and each is traced to the
+sample it shows (:mod:`app.bench.stream_delivery`: the view keeps a key of every image it queues).
+``fps`` counts, on the source's own frame grid, the samples captured in the window whose image reached the
+client, over the wall time those samples span: a 25 Hz sensor whose every frame arrives reads 25.0, and each
+lost frame, skipped estimate or second the simulation fell behind lowers it (``frames_in_window``,
+``delivered_in_window``, ``delivered_fraction``). ``received_fps`` is the plain count of updates that arrived
+within the window, whichever samples they showed (a 25 Hz stream reads 25 +- a frame there by where the
+window starts). The view sends every sample's image by default (``LiveViewConfig.resend_unchanged``), so
+that a constant force image is still delivered at the sensor's rate; with ``--skip-unchanged`` it sends
+only images that changed (``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``:
+received + unchanged). The targets are checked on ``fps`` and on latency from capture to arrival
+(``targets``), and also on ``current_fps`` (``targets_on_current_images``).
 ``thread_cpu_cores`` breaks the process's CPU down by thread name.
-Latency is from the sample's capture (carried
-from the device clock to the host clock) to the arrival at the client of the newest update sent before it.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
 because other programs share the machine, the report also gives the machine's load, the share of a core a
-runnable thread gets (``cpu_share_per_thread`` = cores / max(load, cores)), and the CPU cost per delivered
+runnable thread gets (``cpu_share_per_thread`` = cores / max(load, cores)), and the CPU cost per received
 frame of the view's and viser's own threads (``server_cpu_ms_per_frame``, measured per thread, so the
 simulation's share does not blur it) and the frames one free core could stream at that cost.
 """
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
 import os
 import shutil
 import tempfile
@@ -36,12 +38,12 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import numpy as np
 import psutil
 import viser
 import zstandard
 from websockets.asyncio.client import ClientConnection, connect
 
+from app.bench.stream_delivery import delivery_in_window, match_arrivals
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
 from farm_core.force.estimator import default_threads
@@ -49,6 +51,8 @@ from farm_core.force.estimator import default_threads
 #: the targets of issue 9 (one client, each image stream)
 TARGET_FPS = 25.0
 TARGET_P95_LATENCY_MS = 100.0
+#: after the window, how long the client keeps receiving so the window's last samples can arrive (s)
+ARRIVAL_TAIL_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="CPU threads of the view's FEATS estimator (default: the estimator's, the cores minus one)",
     )
     parser.add_argument(
+        "--feats-workers",
+        type=int,
+        default=None,
+        help="tactile frames the view estimates at once (default: LiveViewConfig.feats_workers)",
+    )
+    parser.add_argument(
         "--thread-nice",
         type=int,
         default=None,
@@ -80,10 +90,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="record the demonstration during the measurement, as a person does while watching (the recorder's"
         " FEATS force and ArUco width streams run too)",
     )
-    parser.add_argument(
+    unchanged = parser.add_mutually_exclusive_group()
+    unchanged.add_argument(
         "--resend-unchanged",
-        action="store_true",
-        help="the view sends every sample's image, also one equal to the last sent (LiveViewConfig.resend_unchanged)",
+        dest="resend_unchanged",
+        action="store_const",
+        const=True,
+        default=None,
+        help="the view sends every sample's image, also one equal to the last sent (the default of"
+        " LiveViewConfig.resend_unchanged)",
+    )
+    unchanged.add_argument(
+        "--skip-unchanged",
+        dest="resend_unchanged",
+        action="store_const",
+        const=False,
+        help="the view does not send an image equal to the last one sent",
     )
 
 
@@ -182,41 +204,44 @@ class ViserClient:
             self._thread.join(timeout=5.0)
 
 
-def image_arrivals(view: LiveView) -> tuple[dict[str, list[int]], Callable[[dict[str, Any], int], None]]:
-    """Per stream, the arrival times (host ns) of image updates, and the client callback that fills them."""
+def image_arrivals(
+    view: LiveView,
+) -> tuple[dict[str, list[tuple[int, int]]], Callable[[dict[str, Any], int], None]]:
+    """Per stream, the image updates received as ``(arrival host ns, key)`` (the key as the view computes
+    it, :class:`app.live.view.SentImage`), and the client callback that fills them."""
     uuids = {h._impl.uuid: name for name, h in view.image_handles().items()}
-    arrivals: dict[str, list[int]] = {k: [] for k in IMAGE_STREAMS}
+    arrivals: dict[str, list[tuple[int, int]]] = {k: [] for k in IMAGE_STREAMS}
 
     def on_message(msg: dict[str, Any], now_ns: int) -> None:
         if msg.get("type") != "GuiUpdateMessage":
             return
         stream = uuids.get(str(msg.get("uuid")))
-        if stream is not None and "_data" in (msg.get("updates") or {}):
-            arrivals[stream].append(now_ns)
+        data = (msg.get("updates") or {}).get("_data")
+        if stream is not None and isinstance(data, bytes):
+            arrivals[stream].append((now_ns, hash(data)))
 
     return arrivals, on_message
-
-
-def latencies_ms(arrivals: list[int], sends: list[tuple[int, int]]) -> list[float]:
-    """For each arrival (host ns), capture->arrival (ms) of the newest update sent before it."""
-    if not sends:
-        return []
-    send_t = np.array([s[0] for s in sends])
-    capture_t = np.array([s[1] for s in sends])
-    out = []
-    for t in arrivals:
-        i = int(np.searchsorted(send_t, t, side="right")) - 1
-        if i >= 0:
-            out.append((t - capture_t[i]) / 1e6)
-    return out
 
 
 class ExpertDemo:
     """A task's scripted expert demonstrating in its own simulated world, paced to real time, episode after
     episode (the scene a person watches while recording): ``rig`` carries the camera, tactile sensor, pose
-    tracker and gripper of that world (``rig.extras["world"]``), as the expert recordings use them."""
+    tracker and gripper of that world (``rig.extras["world"]``), as the expert recordings use them.
 
-    def __init__(self, task: str = "grape", camera_width: int = 848, camera_height: int = 480, seed: int = 0) -> None:
+    The pacing is one schedule across episodes (a reset takes under a millisecond), so the sensors' frame
+    grids run on as a real sensor's do; :meth:`wall_ns_of` gives the host time at which the schedule has a
+    sample of sim time captured. When the simulation falls more than ``max_lag_s`` behind, the schedule
+    restarts from the present and the lost wall time is added to ``behind_s``.
+    """
+
+    def __init__(
+        self,
+        task: str = "grape",
+        camera_width: int = 848,
+        camera_height: int = 480,
+        seed: int = 0,
+        max_lag_s: float = 0.5,
+    ) -> None:
         from app.cli.commands.record import find_task_and_expert, sim_recording_rig
         from sim.rig import parse_sim_settings
         from sim.tasks.env import EnvConfig, TaskEnv
@@ -226,9 +251,13 @@ class ExpertDemo:
         settings = parse_sim_settings({"camera_width": camera_width, "camera_height": camera_height})
         self.expert = expert_cls()
         self.seed = seed
+        self.max_lag_s = max_lag_s
         self.episodes = 0
         #: physics stepped slower than real time by this much in all (s; a loaded machine)
         self.behind_s = 0.0
+        #: (sim ns, host monotonic ns) from which the schedule runs, one per restart, oldest first
+        self._anchors: list[tuple[int, int]] = []
+        self._anchors_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.rig = sim_recording_rig(self.env, settings)
@@ -238,22 +267,39 @@ class ExpertDemo:
         self._thread.start()
         return self
 
+    def wall_ns_of(self, sim_ns: int) -> int:
+        """The host monotonic time (ns) at which the real-time schedule captures sim time ``sim_ns``."""
+        with self._anchors_lock:
+            anchors = list(self._anchors)
+        if not anchors:
+            raise RuntimeError("the demonstration has not started")
+        i = max(0, bisect.bisect_right([a[0] for a in anchors], sim_ns) - 1)
+        sim0, wall0 = anchors[i]
+        return wall0 + (sim_ns - sim0)
+
+    def _anchor(self, sim_ns: int) -> tuple[int, int]:
+        anchor = (sim_ns, time.monotonic_ns())
+        with self._anchors_lock:
+            self._anchors.append(anchor)
+        return anchor
+
     def _run(self) -> None:
         env, world = self.env, self.env.world
+        max_lag_ns = round(self.max_lag_s * 1e9)
+        sim0, wall0 = self._anchor(world.now_ns())
         while not self._stop.is_set():
             obs, info = env.reset(seed=self.seed + self.episodes)
             self.expert.reset(env, obs)
-            wall0, sim0 = time.monotonic(), world.now_ns()
             done = False
             while not done and not self._stop.is_set():
                 obs, _r, terminated, truncated, info = env.step(self.expert.act(obs, info))
                 done = bool(terminated or truncated)
-                ahead_s = (world.now_ns() - sim0) / 1e9 - (time.monotonic() - wall0)
-                if ahead_s > 0:
-                    self._stop.wait(ahead_s)
-                elif ahead_s < -0.5:  # cannot keep up: carry on from here
-                    self.behind_s += -ahead_s
-                    wall0, sim0 = time.monotonic(), world.now_ns()
+                ahead_ns = (world.now_ns() - sim0) - (time.monotonic_ns() - wall0)
+                if ahead_ns > 0:
+                    self._stop.wait(ahead_ns / 1e9)
+                elif ahead_ns < -max_lag_ns:  # cannot keep up: carry on from here
+                    self.behind_s += -ahead_ns / 1e9
+                    sim0, wall0 = self._anchor(world.now_ns())
             self.episodes += 1
 
     def close(self) -> None:
@@ -365,8 +411,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             port=args.port or 0,
             use_feats=not args.no_feats,
             feats_threads=args.feats_threads,
-            resend_unchanged=args.resend_unchanged,
+            **({} if args.resend_unchanged is None else {"resend_unchanged": args.resend_unchanged}),
             **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
+            **({} if args.feats_workers is None else {"feats_workers": args.feats_workers}),
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
         recording: _BenchRecording | None = None
@@ -389,7 +436,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             threads0 = _thread_cpu_s(proc, not_view)
             all0 = _thread_cpu_s(proc, set())
             produced0 = {k: d.sample_count for k, d in (("camera", rig.camera), ("tactile", rig.tactile)) if d}
-            start_ns = time.monotonic_ns()
+            start_ns, dev_start_ns = time.monotonic_ns(), rig.clock.now_ns()
             time.sleep(args.seconds)
             elapsed = time.monotonic() - t0
             view_cpu = (_cpu_s(proc) - c0) / elapsed
@@ -397,7 +444,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             by_name = _cpu_by_thread_name(all0, _thread_cpu_s(proc, set()), elapsed)
             # the view's and viser's threads (new ones count from zero): the streaming cost itself
             view_threads_cpu = sum(v - threads0.get(k, 0.0) for k, v in threads1.items()) / elapsed
-            end_ns = time.monotonic_ns()
+            end_ns, dev_end_ns = time.monotonic_ns(), rig.clock.now_ns()
             produced = {
                 k: (d.sample_count - produced0[k]) / elapsed
                 for k, d in (("camera", rig.camera), ("tactile", rig.tactile))
@@ -406,30 +453,35 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             load1 = os.getloadavg()[0]
             feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view, recording).items()}
             recorded = recording.finish() if recording is not None else None
+            time.sleep(max(0.0, ARRIVAL_TAIL_S - (time.monotonic_ns() - end_ns) / 1e9))
             client.close()
             streams: dict[str, Any] = {}
             for name in IMAGE_STREAMS:
-                source = "camera" if name == "wrist" else "tactile"
-                got = [t for t in arrivals[name] if start_ns <= t <= end_ns]
-                sends = [s for s in view.stats[name].sends if s[0] >= start_ns - 1_000_000_000]
-                lat = latencies_ms(got, sends)
-                in_window = [x for x in view.stats[name].sends if start_ns <= x[0] <= end_ns]
+                device = rig.camera if name == "wrist" else rig.tactile
+                assert device is not None
+                period_ns = round(1e9 / device.rate_hz)  # the simulated publisher's own period
+                sends = list(view.stats[name].sends)
+                deliveries, unmatched = match_arrivals(sends, arrivals[name])
+                # the window's samples: captured from the start on, and a period before the end at the latest
+                # (so the last one was certainly captured while the bench measured)
+                window = (dev_start_ns, dev_end_ns - period_ns)
+                stream = delivery_in_window(deliveries, sends, period_ns, window, demo.wall_ns_of)
+                got = [t for t, _key in arrivals[name] if start_ns <= t <= end_ns]
                 same = [t for t in view.stats[name].unchanged if start_ns <= t <= end_ns]
-                streams[name] = {
-                    "fps": len(got) / elapsed,
-                    # new images the view had to send (an image equal to the last one is not sent again)
-                    "sent_fps": len(in_window) / elapsed,
-                    # samples whose image equalled the one the client already showed (not sent)
-                    "unchanged_fps": len(same) / elapsed,
+                stream.update(
+                    # image updates that arrived in the measurement's wall-clock window, whichever sample
+                    # they showed (a 25 Hz source reads 25 +- a frame over the window here)
+                    received_fps=len(got) / elapsed,
+                    received=len(got),
+                    # updates received that no recorded send explains (0 unless the view's record overflowed)
+                    unmatched=unmatched,
+                    # samples whose image equalled the one the client already showed (not sent unless
+                    # resend_unchanged)
+                    unchanged_fps=len(same) / elapsed,
                     # the rate at which the client's image was brought up to date: received + unchanged
-                    "current_fps": (len(got) + len(same)) / elapsed,
-                    "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
-                    "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,
-                    "received": len(got),
-                    # of the images the rig produced for this stream: 1.0 when every sample reached the
-                    # client (a sensor at 25 Hz then gives fps of 25 +- the window's rounding)
-                    "delivered_fraction": len(got) / elapsed / produced[source] if produced.get(source) else None,
-                }
+                    current_fps=(len(got) + len(same)) / elapsed,
+                )
+                streams[name] = stream
             force_source = view.force_source.detail
         finally:
             if recording is not None:
@@ -448,7 +500,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     n_cpu = psutil.cpu_count() or 1
     load = (load0 + load1) / 2
-    frames_per_s = sum(s["fps"] for s in streams.values())
+    frames_per_s = sum(s["received_fps"] for s in streams.values())
     cost = view_cpu - base_cpu
     return {
         "bench": "stream",
@@ -457,6 +509,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "force_source": force_source,
         "resend_unchanged": view_cfg.resend_unchanged,
         "thread_nice": view_cfg.thread_nice,
+        "feats_workers": view_cfg.feats_workers,
         "feats_threads": view_cfg.feats_threads or default_threads(),
         "streams": streams,
         "server_cpu_baseline_cores": base_cpu,

@@ -10,7 +10,14 @@ from app.live.view import LiveView, LiveViewConfig, RigOnlyRuntime, RuntimeView
 def attach(runtime: RuntimeView, settings: Any) -> LiveView:
     """Start the live view for ``runtime`` on ``settings.host`` (loopback by default) and ``settings.viser_port``
     (0 picks a free port; ``LiveView.port`` / ``LiveView.url`` tell which)."""
-    return LiveView(runtime, LiveViewConfig(host=str(settings.host), port=int(settings.viser_port)))
+    return LiveView(
+        runtime,
+        LiveViewConfig(
+            host=str(settings.host),
+            port=int(settings.viser_port),
+            resend_unchanged=bool(settings.live_resend_unchanged),
+        ),
+    )
 
 
 __all__ = ["LiveView", "LiveViewConfig", "RigOnlyRuntime", "attach"]

@@ -12,8 +12,9 @@ It runs its own viser server (its own port, loopback by default) and three threa
   steps the dual-mode gripper controller with the estimate;
 * ``live-feats`` loads the FEATS pipeline once in the background (importing torch and tracing the network
   take seconds) and re-checks for the weights file every ``weights_poll_s`` while it is missing;
-  ``live-feats-run`` then estimates the force of the newest tactile frame whenever it is free (a slow
-  estimator skips frames, counted in ``feats_skipped``, and never holds up the tactile image).
+  ``feats_workers`` ``live-feats-run`` threads then estimate the force of the newest tactile frame whenever
+  one is free, and show the estimates in capture order (a slow estimator skips frames, counted in
+  ``feats_skipped``, and never holds up the tactile image).
 
 With ``thread_nice`` > 0 these threads run that many nice steps below the thread that made the view, so that
 on busy cores the simulation (and a recorder) come first. The image threads wait on the camera and the tactile
@@ -37,7 +38,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import cv2
 import mujoco
@@ -122,10 +123,11 @@ class LiveViewConfig:
     wrist_jpeg_quality: int = 80
     tactile_jpeg_quality: int = 85
     #: every new sample updates its image stream, also when the image equals the one shown (as a video
-    #: stream does), so a stalled stream and a constant picture can be told apart; off by default: a
-    #: browser on a small machine then decodes only what changed (with it on, the suite's browser tests
-    #: on 2 cores, software WebGL and an embedded view, ran out of time)
-    resend_unchanged: bool = False
+    #: stream does; the encoded image is reused), so a stalled stream and a constant picture can be told
+    #: apart and every stream runs at its sensor's rate; off, a browser decodes only what changed, which a
+    #: 2-core machine with software WebGL needs for the dashboard with the view embedded
+    #: (``FARM_LIVE_RESEND_UNCHANGED=false``; the suite's browser tests run so)
+    resend_unchanged: bool = True
     #: nice increment of the view's own threads (images, force, FEATS runs), so that on busy cores the
     #: rig's simulation and a recorder come first; 0 by default: on the 2-core machine, 5 raised the
     #: simulated tactile rate by ~0.7 Hz but cost the force streams ~1 fps and ~15 ms p95 (bench stream)
@@ -137,6 +139,10 @@ class LiveViewConfig:
     use_feats: bool = True
     #: CPU threads of the view's FEATS estimator (None: farm_core.force.estimator.default_threads())
     feats_threads: int | None = None
+    #: tactile frames estimated at once (each worker takes the newest frame when it is free; the estimator
+    #: runs as many at once as it was built for, see default_parallel_frames); 1 by default: on the 2-core
+    #: machine two workers took the simulation's core without delivering more force images (bench stream)
+    feats_workers: int = 1
     weights_poll_s: float = 10.0
     #: hand control: nudge step of the buttons, slider ranges
     nudge_step_m: float = 0.005
@@ -149,15 +155,29 @@ class LiveViewConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
 
 
+class SentImage(NamedTuple):
+    """One image update the view queued for its browsers."""
+
+    #: when it was queued (host monotonic ns; taken before its image was encoded)
+    sent_ns: int
+    #: when its sample was captured, on the host clock: the sample's age on the device clock at sending,
+    #: subtracted from ``sent_ns``
+    capture_host_ns: int
+    #: when its sample was captured, on the device's own clock (the sample's ``t_ns``)
+    capture_device_ns: int
+    #: ``hash()`` of the encoded image bytes the update carries, so a client in this process can tell which
+    #: update it received (equal images have equal keys)
+    key: int
+
+
 @dataclass
 class StreamStats:
-    """Per image stream: updates sent, and for the recent ones (host monotonic ns) when each was sent and
-    when its sample was captured (the sample's age on the device clock, carried over to the host clock);
-    ``unchanged``: when a new sample's image equalled the one last sent, so the browser already showed it
-    and nothing was sent."""
+    """Per image stream: updates sent, and the recent ones (:class:`SentImage`); ``unchanged``: when a new
+    sample's image equalled the one last sent (host monotonic ns), so the browser already showed it and
+    nothing was sent."""
 
     sent: int = 0
-    sends: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=4096))
+    sends: deque[SentImage] = field(default_factory=lambda: deque(maxlen=4096))
     unchanged: deque[int] = field(default_factory=lambda: deque(maxlen=4096))
 
 
@@ -224,8 +244,12 @@ class LiveView:
         self._loader: threading.Thread | None = None
         self._feats_cond = threading.Condition()
         self._feats_slot: tuple[Rig, TactileFrame] | None = None
-        self._feats_thread: threading.Thread | None = None
-        #: tactile frames FEATS had no time for (a newer frame replaced them before it was free)
+        self._feats_threads: list[threading.Thread] = []
+        #: estimates sent and the controller stepped in capture order, the newest frame's last
+        self._apply_lock = threading.Lock()
+        self._applied_t_ns: int | None = None
+        #: tactile frames FEATS had no time for (a newer frame replaced them before a worker was free, or a
+        #: worker finished a frame after a newer one had been shown)
         self.feats_skipped = 0
         weights = self.config.feats_weights or default_feats_weights()
         self._weights = weights
@@ -534,6 +558,8 @@ class LiveView:
         self, handle: viser.GuiImageHandle, stream: str, img: npt.NDArray[Any], capture_ns: int, now_ns: int
     ) -> bool:
         """Send ``img`` on ``stream``; with ``resend_unchanged`` off, not when it equals the last one sent."""
+        # taken before the update is queued: viser's loop may deliver it before the setter returns
+        queued_ns = time.monotonic_ns()
         last = self._last_pushed.get(stream)
         if last is not None and last.shape == img.shape and np.array_equal(last, img):
             if not self.config.resend_unchanged:
@@ -546,10 +572,10 @@ class LiveView:
             handle.image = img
         self._last_pushed[stream] = img
         st = self.stats[stream]
-        host_now = time.monotonic_ns()
+        key = hash(handle._data)
         with self._lock:
             st.sent += 1
-            st.sends.append((host_now, host_now - max(0, now_ns - capture_ns)))
+            st.sends.append(SentImage(queued_ns, queued_ns - max(0, now_ns - capture_ns), capture_ns, key))
         return True
 
     def _mark_unchanged(self, stream: str) -> None:
@@ -679,9 +705,10 @@ class LiveView:
                     self.feats_skipped += 1
                 self._feats_slot = (rig, frame)
                 self._feats_cond.notify()
-                if self._feats_thread is None:
-                    self._feats_thread = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
-                    self._feats_thread.start()
+                while len(self._feats_threads) < max(1, self.config.feats_workers):
+                    th = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
+                    self._feats_threads.append(th)
+                    th.start()
             return
         grid, fz, source = self.force_of(frame, rig)
         self._apply_force(rig, frame, grid, fz, source)
@@ -697,7 +724,12 @@ class LiveView:
             rig, frame = job
             try:
                 grid, fz, source = self.force_of(frame, rig)
-                self._apply_force(rig, frame, grid, fz, source)
+                with self._apply_lock:
+                    if self._applied_t_ns is not None and frame.t_ns <= self._applied_t_ns:
+                        self.feats_skipped += 1  # another worker showed a newer frame meanwhile
+                        continue
+                    self._applied_t_ns = frame.t_ns
+                    self._apply_force(rig, frame, grid, fz, source)
             except Exception:
                 log.exception("live view FEATS update failed")
                 self._stop.wait(1.0)
@@ -816,6 +848,6 @@ class LiveView:
                 self._unsubscribe()
         with self._feats_cond:
             self._feats_cond.notify_all()
-        for th in [*self._threads, *([self._feats_thread] if self._feats_thread is not None else [])]:
+        for th in [*self._threads, *self._feats_threads]:
             th.join(timeout=2.0)
         self.server.stop()

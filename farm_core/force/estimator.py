@@ -212,6 +212,13 @@ def default_threads() -> int:
     return max(1, min(DEFAULT_MAX_THREADS, (os.cpu_count() or 1) - SPARE_CORES))
 
 
+def default_parallel_frames(threads: int) -> int:
+    """How many frames an OpenVINO estimator of ``threads`` threads per frame computes at once when callers
+    ask concurrently: as many as the cores less :data:`SPARE_CORES` hold, at least one (so one on 2 cores,
+    where a second frame at once took the simulation's core: ``farm bench stream --feats-workers 2``)."""
+    return max(1, ((os.cpu_count() or 1) - SPARE_CORES) // max(1, threads))
+
+
 #: how many recent read-only frames an estimator remembers the estimates of: over a second of a 25 Hz
 #: sensor, the most the recorder's force stream lags the live view by on a loaded machine
 ESTIMATE_CACHE_FRAMES = 32
@@ -315,7 +322,8 @@ class ForceEstimator:
         elif self.backend == "openvino":
             from farm_core.force.openvino_runner import OpenVinoRunner
 
-            self._runner = OpenVinoRunner(self.net, threads=self.threads or default_threads())
+            threads = self.threads or default_threads()
+            self._runner = OpenVinoRunner(self.net, threads=threads, parallel=default_parallel_frames(threads))
         elif self.backend == "jit":
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # jit.trace is deprecated in favour of torch.compile/export

@@ -48,8 +48,15 @@ def conversion_key(model: torch.nn.Module, ov_version: str) -> str:
     return h.hexdigest()
 
 
-#: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout
-_COMPILE_CONFIG: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
+#: OpenVINO CPU settings: one stream tuned for the latency of a single frame, fp32 throughout. Its threads
+#: are not pinned to cores: a pinned thread cannot move off a core the simulation or the renderer holds, and
+#: two pinned single-thread requests land on the same core (2 cores: two concurrent requests gave 59.5 ms
+#: each pinned, 33 ms each unpinned, against 30 ms for one alone)
+_COMPILE_CONFIG: dict[str, Any] = {
+    "PERFORMANCE_HINT": "LATENCY",
+    "INFERENCE_PRECISION_HINT": "f32",
+    "ENABLE_CPU_PINNING": False,
+}
 
 
 class OpenVinoRunner:
@@ -59,19 +66,21 @@ class OpenVinoRunner:
     (/255, NHWC -> NCHW) done inside the compiled graph so no torch op runs (and spins its thread pool)
     next to OpenVINO's.
 
-    The model is converted and compiled once per input kind, for batch 1; a batch runs frame by frame
+    The model is converted once and compiled per input kind, for batch 1; a batch runs frame by frame
     (on the CPU a batch is no faster per frame, and the recorder's batches come in every size, each of
-    which would otherwise cost a compilation of about a second). Calls are serialised because an OpenVINO
-    infer request serves one call at a time, and the estimator is shared by the view, recorder and
-    controller threads.
-    ``threads`` caps OpenVINO's CPU threads (like ``torch.set_num_threads``).
+    which would otherwise cost a compilation of about a second). An OpenVINO infer request serves one call
+    at a time, and the estimator is shared by the view, recorder and controller threads: up to
+    ``parallel`` calls run at once, each on its own compiled request (made when a call first finds every
+    request busy, about 0.3 s), and further callers wait for one to be free.
+    ``threads`` caps the CPU threads of each request (like ``torch.set_num_threads``); ``parallel`` is 1
+    unless given (the estimator's default: :func:`farm_core.force.estimator.default_parallel_frames`).
 
     The conversion (a TorchScript trace and OpenVINO's frontend: about 6 s of CPU on 2 cores) is kept in
     ``cache_dir("openvino")`` under :func:`conversion_key`, so a later process with the same weights and
     code reads the converted graph instead (``cache=False`` always converts).
     """
 
-    def __init__(self, model: torch.nn.Module, threads: int, cache: bool = True) -> None:
+    def __init__(self, model: torch.nn.Module, threads: int, cache: bool = True, parallel: int | None = None) -> None:
         # model conversion would otherwise start HTTPS requests to OpenVINO's usage telemetry: a lab tool
         # does not phone home (set OPENVINO_TELEMETRY_OPTOUT=0 to allow it)
         os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
@@ -84,9 +93,13 @@ class OpenVinoRunner:
         #: where the converted graph came from: "converted" or "cache"
         self.source = "converted"
         self._model = self._converted(model.eval(), cache)
-        self._config = dict(_COMPILE_CONFIG, INFERENCE_NUM_THREADS=max(1, int(threads)))
-        self._requests: dict[bool, Any] = {}
-        self._lock = threading.Lock()
+        self.threads = max(1, int(threads))
+        self.parallel = max(1, int(parallel)) if parallel is not None else 1
+        self._config = dict(_COMPILE_CONFIG, INFERENCE_NUM_THREADS=self.threads)
+        #: idle infer requests, and how many exist, per input kind (uint8 crops or float tensors)
+        self._idle: dict[bool, list[Any]] = {False: [], True: []}
+        self._made: dict[bool, int] = {False: 0, True: 0}
+        self._cond = threading.Condition()
 
     def _converted(self, model: torch.nn.Module, cache: bool) -> Any:
         ov = self._ov
@@ -114,29 +127,56 @@ class OpenVinoRunner:
                 log.warning("could not keep the converted FEATS graph in %s: %s", path.parent, err)
         return converted
 
-    def _request(self, u8: bool) -> Any:
-        req = self._requests.get(u8)
-        if req is None:
-            ov = self._ov
-            model = self._model.clone()
-            if u8:
-                from openvino.preprocess import PrePostProcessor
+    def _compile(self, u8: bool) -> Any:
+        """A new infer request for float NCHW tensors, or (``u8``) for uint8 NHWC crops scaled in the graph."""
+        ov = self._ov
+        model = self._model.clone()
+        if u8:
+            from openvino.preprocess import PrePostProcessor
 
-                ppp = PrePostProcessor(model)
-                ppp.input().tensor().set_element_type(ov.Type.u8).set_layout(ov.Layout("NHWC"))
-                ppp.input().model().set_layout(ov.Layout("NCHW"))
-                ppp.input().preprocess().convert_element_type(ov.Type.f32).scale(255.0)
-                model = ppp.build()
-            req = self._core.compile_model(model, "CPU", self._config).create_infer_request()
-            self._requests[u8] = req
-        return req
+            ppp = PrePostProcessor(model)
+            ppp.input().tensor().set_element_type(ov.Type.u8).set_layout(ov.Layout("NHWC"))
+            ppp.input().model().set_layout(ov.Layout("NCHW"))
+            ppp.input().preprocess().convert_element_type(ov.Type.f32).scale(255.0)
+            model = ppp.build()
+        return self._core.compile_model(model, "CPU", self._config).create_infer_request()
+
+    def _acquire(self, u8: bool) -> Any:
+        """An idle request of this kind: a free one, a new one while fewer than ``parallel`` exist, or the
+        next one another caller releases."""
+        with self._cond:
+            while not self._idle[u8] and self._made[u8] >= self.parallel:
+                self._cond.wait()
+            if self._idle[u8]:
+                return self._idle[u8].pop()
+            self._made[u8] += 1
+        try:
+            return self._compile(u8)
+        except BaseException:
+            with self._cond:
+                self._made[u8] -= 1
+                self._cond.notify()
+            raise
+
+    def _release(self, u8: bool, req: Any) -> None:
+        with self._cond:
+            self._idle[u8].append(req)
+            self._cond.notify()
+
+    @property
+    def requests(self) -> int:
+        """Infer requests compiled so far (of both input kinds)."""
+        with self._cond:
+            return self._made[False] + self._made[True]
 
     def _run(self, arr: npt.NDArray[Any], u8: bool) -> npt.NDArray[np.float32]:
         out = np.empty((arr.shape[0], 3, *OUTPUT_SIZE), np.float32)
-        with self._lock:
-            req = self._request(u8)
+        req = self._acquire(u8)
+        try:
             for i in range(arr.shape[0]):
                 out[i] = req.infer({0: arr[i : i + 1]})[0][0]
+        finally:
+            self._release(u8, req)
         return out
 
     def infer_u8(self, crops: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:

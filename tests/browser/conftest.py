@@ -71,6 +71,8 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
         "FARM_DATA_DIR": str(root / "data"),
         "FARM_DATABASE_URL": f"sqlite:///{root / 'farm.db'}",
         "FARM_DASHBOARD_DIR": str(dist.parent),
+        # Chromium with software WebGL on 2 cores, the view embedded: decode only the images that change
+        "FARM_LIVE_RESEND_UNCHANGED": "false",
         "MUJOCO_GL": "egl",
     }
     farm = shutil.which("farm", path=str(Path(sys.executable).parent)) or "farm"

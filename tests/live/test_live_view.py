@@ -82,7 +82,8 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, r
 
             _wait(moving_and_all_arrived, 60, "updates of every image stream")
             if resend_unchanged:  # every tactile sample updates the force images, though they stay the same
-                _wait(lambda: all(len(arrivals[k]) >= 5 for k in ("shear_x", "normal_z")), 30, "force updates")
+                # (the view's first client also receives the blank image each panel starts with)
+                _wait(lambda: all(len(arrivals[k]) >= 6 for k in ("shear_x", "normal_z")), 30, "force updates")
             assert rig.arm is not None
             rig.arm.send_target(T0)
         finally:
@@ -253,3 +254,16 @@ def test_feats_loads_in_the_background_while_images_keep_flowing(
     # the tactile images kept coming while torch traced the network
     assert during_load["tactile"] >= 1 and during_load["normal_z"] >= 1
     assert "FEATS estimate" in view.force_source.detail
+
+
+def test_the_server_setting_chooses_whether_unchanged_images_are_sent(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.config import Settings
+    from app.live import attach
+
+    assert Settings().live_resend_unchanged is True  # as a video stream: every sample's image
+    monkeypatch.setenv("FARM_LIVE_RESEND_UNCHANGED", "false")
+    view = attach(RigOnlyRuntime(None), Settings(viser_port=0))
+    try:
+        assert view.config.resend_unchanged is False and view.config.host == "127.0.0.1"
+    finally:
+        view.close()

@@ -29,11 +29,15 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
     for name in ("wrist", "tactile"):
         s = res["streams"][name]
         assert s["received"] > 0 and s["p95_latency_ms"] is not None and s["p95_latency_ms"] > 0
-    for s in res["streams"].values():
+    for name, s in res["streams"].items():
         # what the client was kept current with is what it received plus what it already showed; every
         # sample is sent, so nothing counts as unchanged
-        assert abs(s["current_fps"] - (s["fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
-        assert s["delivered_fraction"] is not None and 0 < s["delivered_fraction"] <= 1.1
+        assert abs(s["current_fps"] - (s["received_fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
+        # every received image is traced to the sample it shows, and the rate is read on the source's grid
+        assert s["unmatched"] == 0, name
+        assert 0 < s["delivered_in_window"] <= s["frames_in_window"]
+        assert s["delivered_fraction"] == s["delivered_in_window"] / s["frames_in_window"]
+        assert s["fps"] <= 1000.0 / s["period_ms"] + 1e-6
     assert set(res["targets_on_current_images"]) == {"current_fps>=25", "p95_latency_ms<=100 where sent"}
     assert res["produced_fps"]["tactile"] > 0 and res["server_cpu_streaming_cores"] > 0
     # the simulation runs on the demonstration's thread, the view on its own named threads

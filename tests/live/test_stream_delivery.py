@@ -1,0 +1,93 @@
+"""Tracing received live-view images to the samples they show, and the rate of a stream on its source's grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.bench.stream_delivery import Delivery, delivery_in_window, frame_window, match_arrivals
+from app.live.view import SentImage
+
+MS = 1_000_000
+PERIOD = 40 * MS  # the tactile sensor's 25 Hz
+
+
+def _send(t_ms: float, key: int, capture_ms: float | None = None) -> SentImage:
+    cap = round((t_ms if capture_ms is None else capture_ms) * MS)
+    return SentImage(round(t_ms * MS), cap, cap, key)
+
+
+def test_arrivals_are_matched_in_order_and_a_dropped_update_is_skipped() -> None:
+    sends = [_send(0, 1), _send(40, 2), _send(80, 3), _send(120, 4)]
+    # update 2 was replaced by update 3 before it went out
+    deliveries, unmatched = match_arrivals(sends, [(10 * MS, 1), (95 * MS, 3), (130 * MS, 4)])
+    assert unmatched == 0
+    assert [d.sent.key for d in deliveries] == [1, 3, 4]
+    assert [d.arrival_ns for d in deliveries] == [10 * MS, 95 * MS, 130 * MS]
+
+
+def test_equal_images_go_to_the_latest_send_that_keeps_the_order() -> None:
+    # an unchanged image sent three times; two arrive
+    sends = [_send(0, 7), _send(40, 7), _send(80, 7)]
+    deliveries, _ = match_arrivals(sends, [(50 * MS, 7), (90 * MS, 7)])
+    assert [d.sent.sent_ns for d in deliveries] == [40 * MS, 80 * MS]
+
+
+def test_an_arrival_no_send_explains_is_counted_and_takes_nothing() -> None:
+    sends = [_send(0, 1), _send(40, 2)]
+    # key 9 was never recorded; key 2 "arriving" before it was sent cannot be that send
+    deliveries, unmatched = match_arrivals(sends, [(5 * MS, 1), (20 * MS, 2), (41 * MS, 9), (50 * MS, 2)])
+    assert unmatched == 2
+    assert [(d.sent.key, d.arrival_ns) for d in deliveries] == [(1, 5 * MS), (2, 50 * MS)]
+
+
+@pytest.mark.parametrize(("start_ms", "first_ms", "frames"), [(0, 0, 26), (1, 40, 25), (39, 40, 25), (40, 40, 25)])
+def test_the_window_holds_the_grid_points_of_its_span(start_ms: int, first_ms: int, frames: int) -> None:
+    win = frame_window(grid_point_ns=2000 * MS, period_ns=PERIOD, start_ns=start_ms * MS, end_ns=1000 * MS)
+    assert win.first_ns == first_ms * MS and win.frames == frames
+    assert win.lo_ns == win.first_ns - PERIOD // 2 and win.hi_ns - win.lo_ns == frames * PERIOD
+    with pytest.raises(ValueError, match="period"):
+        frame_window(0, 0, 0, 1)
+
+
+def _stream(
+    n: int, lost: frozenset[int] = frozenset(), jitter_ms: float = 0.0, seed: int = 0
+) -> tuple[list[SentImage], list[Delivery]]:
+    """``n`` samples of a 25 Hz source starting at 1 s, captured a little off their grid points, each
+    sent at capture and arriving 30 ms later unless its index is in ``lost``."""
+    rng = np.random.default_rng(seed)
+    sends, deliveries = [], []
+    for k in range(n):
+        cap = 1000.0 + 40.0 * k + float(rng.uniform(0, jitter_ms))
+        s = _send(cap, k)
+        sends.append(s)
+        if k not in lost:
+            deliveries.append(Delivery(s, s.sent_ns + 30 * MS))
+    return sends, deliveries
+
+
+def test_a_lossless_real_time_stream_reads_its_rate_wherever_the_window_starts() -> None:
+    sends, deliveries = _stream(400, jitter_ms=3.0)
+    for offset_ms in np.linspace(0, 80, 17):
+        start = round((1500 + offset_ms) * MS)
+        res = delivery_in_window(deliveries, sends, PERIOD, (start, start + 10_000 * MS), lambda t: t)
+        assert res["fps"] == 25.0 and res["delivered_fraction"] == 1.0
+        assert res["frames_in_window"] in (250, 251)
+        assert res["p95_latency_ms"] == pytest.approx(30.0)
+
+
+def test_lost_samples_and_a_source_behind_real_time_lower_the_rate() -> None:
+    sends, deliveries = _stream(400, lost=frozenset({100, 101, 150}))
+    window = (2000 * MS, 11_960 * MS)  # 250 grid points, samples 25..274
+    res = delivery_in_window(deliveries, sends, PERIOD, window, lambda t: t)
+    assert res["frames_in_window"] == 250 and res["delivered_in_window"] == 247
+    assert res["fps"] == pytest.approx(24.7)
+
+    # the simulation fell 0.4 s behind at 5 s and its schedule restarted from there
+    def behind(t: int) -> int:
+        return t if t < 5000 * MS else t + 400 * MS
+
+    res = delivery_in_window(deliveries, sends, PERIOD, window, behind)
+    assert res["window_s"] == pytest.approx(10.4) and res["fps"] == pytest.approx(247 / 10.4)
+    # latency runs from the capture the view saw; the schedule's figure is reported beside it
+    assert res["p95_latency_ms"] == pytest.approx(30.0) and res["p95_latency_from_schedule_ms"] is not None
