@@ -6,7 +6,7 @@ protocol (:func:`decode_frame`) records the image updates it receives per stream
 sample it shows (:mod:`app.bench.stream_delivery`: the view keeps a key of every image it queues).
 ``fps`` counts, on the source's own frame grid, the samples captured in the window whose image reached the
 client, over the wall time those samples span: a 25 Hz sensor whose every frame arrives reads 25.0, and each
-lost frame, skipped estimate or second the simulation fell behind lowers it (``frames_in_window``,
+lost frame, skipped estimate or second the simulation lost (``DEMO_MAX_LAG_S``) lowers it (``frames_in_window``,
 ``delivered_in_window``, ``delivered_fraction``). ``received_fps`` is the plain count of updates that arrived
 within the window, whichever samples they showed (a 25 Hz stream reads 25 +- a frame there by where the
 window starts). The view sends every sample's image by default (``LiveViewConfig.resend_unchanged``), so
@@ -53,6 +53,9 @@ TARGET_FPS = 25.0
 TARGET_P95_LATENCY_MS = 100.0
 #: after the window, how long the client keeps receiving so the window's last samples can arrive (s)
 ARRIVAL_TAIL_S = 1.0
+#: how far the demonstration may fall behind real time before its schedule restarts from the present and
+#: the time counts as lost (s): beyond the latency target, a late sample is one a real-time sensor missed
+DEMO_MAX_LAG_S = 0.1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -228,10 +231,11 @@ class ExpertDemo:
     episode (the scene a person watches while recording): ``rig`` carries the camera, tactile sensor, pose
     tracker and gripper of that world (``rig.extras["world"]``), as the expert recordings use them.
 
-    The pacing is one schedule across episodes (a reset takes under a millisecond), so the sensors' frame
-    grids run on as a real sensor's do; :meth:`wall_ns_of` gives the host time at which the schedule has a
-    sample of sim time captured. When the simulation falls more than ``max_lag_s`` behind, the schedule
-    restarts from the present and the lost wall time is added to ``behind_s``.
+    The pacing is one schedule across episodes (a reset takes under a millisecond and the sim clock runs on);
+    :meth:`wall_ns_of` gives the host time at which the schedule has a sample of sim time captured. When the
+    simulation falls more than ``max_lag_s`` behind, the schedule restarts from the present and the lost
+    wall time is added to ``behind_s``; a smaller lag is caught up, and shows in how late samples arrive
+    against the schedule.
     """
 
     def __init__(
@@ -240,7 +244,7 @@ class ExpertDemo:
         camera_width: int = 848,
         camera_height: int = 480,
         seed: int = 0,
-        max_lag_s: float = 0.5,
+        max_lag_s: float = DEMO_MAX_LAG_S,
     ) -> None:
         from app.cli.commands.record import find_task_and_expert, sim_recording_rig
         from sim.rig import parse_sim_settings
@@ -460,21 +464,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 device = rig.camera if name == "wrist" else rig.tactile
                 assert device is not None
                 period_ns = round(1e9 / device.rate_hz)  # the simulated publisher's own period
-                sends = list(view.stats[name].sends)
-                deliveries, unmatched = match_arrivals(sends, arrivals[name])
+                with view._lock:  # the view is still streaming
+                    sends = list(view.stats[name].sends)
+                    unchanged = list(view.stats[name].unchanged)
+                matching = match_arrivals(sends, arrivals[name])
                 # the window's samples: captured from the start on, and a period before the end at the latest
                 # (so the last one was certainly captured while the bench measured)
                 window = (dev_start_ns, dev_end_ns - period_ns)
-                stream = delivery_in_window(deliveries, sends, period_ns, window, demo.wall_ns_of)
+                stream = delivery_in_window(matching, sends, period_ns, window, demo.wall_ns_of)
                 got = [t for t, _key in arrivals[name] if start_ns <= t <= end_ns]
-                same = [t for t in view.stats[name].unchanged if start_ns <= t <= end_ns]
+                same = [t for t in unchanged if start_ns <= t <= end_ns]
                 stream.update(
                     # image updates that arrived in the measurement's wall-clock window, whichever sample
                     # they showed (a 25 Hz source reads 25 +- a frame over the window here)
                     received_fps=len(got) / elapsed,
                     received=len(got),
                     # updates received that no recorded send explains (0 unless the view's record overflowed)
-                    unmatched=unmatched,
+                    unmatched=matching.unmatched,
                     # samples whose image equalled the one the client already showed (not sent unless
                     # resend_unchanged)
                     unchanged_fps=len(same) / elapsed,

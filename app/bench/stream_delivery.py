@@ -26,20 +26,60 @@ class Delivery:
 
     sent: SentImage
     arrival_ns: int
+    #: False when the image was one of a run of equal images that lost some, so the sample is a guess
+    exact: bool = True
 
 
-def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int]]) -> tuple[list[Delivery], int]:
+@dataclass(frozen=True)
+class Run:
+    """Consecutive sends of one image (equal keys), ``sends[start:stop]``, and how many of them arrived.
+    When fewer arrived than were sent, the client cannot tell which (``exact`` is False)."""
+
+    start: int
+    stop: int
+    arrived: int
+
+    @property
+    def exact(self) -> bool:
+        return self.arrived == self.stop - self.start
+
+
+@dataclass(frozen=True)
+class Matching:
+    """What :func:`match_arrivals` found: the deliveries (oldest first), the runs of equal images, and the
+    arrivals no recorded send explains (sent before the view's record begins)."""
+
+    deliveries: list[Delivery]
+    runs: list[Run]
+    unmatched: int
+
+
+def _runs(sends: Sequence[SentImage]) -> list[Run]:
+    out: list[Run] = []
+    start = 0
+    for i in range(1, len(sends) + 1):
+        if i == len(sends) or sends[i].key != sends[start].key:
+            out.append(Run(start, i, 0))
+            start = i
+    return out
+
+
+def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int]]) -> Matching:
     """Pair received updates with the sends they carried.
 
     ``sends`` are in the order the view queued them; ``arrivals`` are ``(arrival_ns, key)`` in the order the
     client received them. A connection delivers one stream's updates in order and may drop an older update
     that had not gone out yet when a newer one replaced it, never reorder them, so the arrivals are an
-    in-order subsequence of the sends. Each arrival is matched to a send with its key, queued before it
-    arrived; among equal images (equal keys) the latest send that keeps the order, so a repeated image is
-    never attributed to a sample older than it can be. Returns the deliveries, oldest first, and the number
-    of arrivals no recorded send explains (sent before the view's record begins).
+    in-order subsequence of the sends. Each arrival is first placed in a run of equal images (the latest one
+    with its key that keeps the order and was queued before it arrived). Within a run whose every send
+    arrived, the k-th arrival is the k-th send; within a run that lost some, which ones arrived is unknown,
+    and the arrivals go to the oldest sends that keep the order, so their latency is never understated.
     """
-    out: list[Delivery] = []
+    runs = _runs(sends)
+    run_of = np.empty(len(sends), dtype=np.int64)
+    for r, run in enumerate(runs):
+        run_of[run.start : run.stop] = r
+    placed: list[list[int]] = [[] for _ in runs]  # arrival times per run, oldest first after the reversal
     unmatched = 0
     j = len(sends) - 1
     for arrival_ns, key in reversed(arrivals):
@@ -49,10 +89,21 @@ def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int
         if i < 0:
             unmatched += 1  # leave the pointer where it was: the next arrival may still match
             continue
-        out.append(Delivery(sends[i], arrival_ns))
+        placed[int(run_of[i])].append(arrival_ns)
         j = i - 1
-    out.reverse()
-    return out, unmatched
+    deliveries: list[Delivery] = []
+    out_runs: list[Run] = []
+    for run, times in zip(runs, placed, strict=True):
+        times.reverse()
+        k, exact = run.start, len(times) == run.stop - run.start
+        for t in times:  # in order; with every send arrived this is the k-th send for the k-th arrival
+            while sends[k].sent_ns > t:
+                k += 1
+            deliveries.append(Delivery(sends[k], t, exact))
+            k += 1
+        out_runs.append(Run(run.start, run.stop, len(times)))
+    deliveries.sort(key=lambda d: d.arrival_ns)
+    return Matching(deliveries, out_runs, unmatched)
 
 
 @dataclass(frozen=True)
@@ -85,7 +136,7 @@ def frame_window(grid_point_ns: int, period_ns: int, start_ns: int, end_ns: int)
 
 
 def delivery_in_window(
-    deliveries: Sequence[Delivery],
+    matching: Matching,
     sends: Sequence[SentImage],
     period_ns: int,
     device_window_ns: tuple[int, int],
@@ -95,28 +146,44 @@ def delivery_in_window(
 
     The window is the source's grid points in that span (:func:`frame_window`, the grid taken from the
     view's sends); ``wall_ns_of`` maps a device time to the host time at which a real-time source captures
-    it (for a simulated rig: the pacing of its simulation, which falls behind the wall clock when the machine
-    cannot keep up). ``fps`` is the samples delivered over the wall time the window's samples span, so it
-    is the source's rate when every sample arrives and the source keeps real time, and lower by every
-    sample lost or skipped and by every second the source fell behind. Latency runs from capture on the
-    host clock (the time the view sent it, less the sample's age on the device clock then) to arrival;
+    it (for a simulated rig: the pacing of its simulation, which restarts from the present when the
+    simulation falls too far behind, so the wall time it lost is part of the span). A grid point counts as
+    delivered when a sample captured within half a period of it arrived, once however many did; in a run of
+    equal images that lost some, the losses count against the window's samples first, since which ones
+    arrived is unknown. ``fps`` is the grid points delivered over the wall time the window's samples span:
+    the source's rate when every sample arrives and the source keeps real time, and lower by every sample
+    lost or skipped and by the wall time the source lost. Latency runs from capture on the host clock (the
+    time the view sent it, less the sample's age on the device clock then) to arrival;
     ``p95_latency_from_schedule_ms`` runs from the real-time schedule instead, so it also holds how late a
-    source that fell behind captured.
+    source that lagged captured.
     """
     lo_dev, hi_dev = device_window_ns
     inside = [s for s in sends if lo_dev <= s.capture_device_ns <= hi_dev]
     win = frame_window(inside[0].capture_device_ns if inside else lo_dev, period_ns, lo_dev, hi_dev)
-    got = {d.sent.capture_device_ns: d for d in deliveries if win.lo_ns <= d.sent.capture_device_ns < win.hi_ns}
+
+    def in_window(s: SentImage) -> bool:
+        return win.lo_ns <= s.capture_device_ns < win.hi_ns
+
+    got = [d for d in matching.deliveries if in_window(d.sent)]
+    slots = {(d.sent.capture_device_ns - win.lo_ns) // period_ns for d in got if d.exact}
+    lossy = [run for run in matching.runs if not run.exact]
+    from_lossy = 0
+    for run in lossy:
+        outside = sum(1 for i in range(run.start, run.stop) if not in_window(sends[i]))
+        from_lossy += max(0, run.arrived - outside)
+    delivered = min(win.frames, len(slots) + from_lossy)
     wall_s = (wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns)) / 1e9
-    lat = [(d.arrival_ns - d.sent.capture_host_ns) / 1e6 for d in got.values()]
-    # the same from the real-time schedule: adds how late a source that fell behind captured the sample
-    late = [(d.arrival_ns - wall_ns_of(d.sent.capture_device_ns)) / 1e6 for d in got.values()]
+    lat = [(d.arrival_ns - d.sent.capture_host_ns) / 1e6 for d in got]
+    # the same from the real-time schedule: adds how late a source that lagged captured the sample
+    late = [(d.arrival_ns - wall_ns_of(d.sent.capture_device_ns)) / 1e6 for d in got]
     return {
-        "fps": len(got) / wall_s if wall_s > 0 else 0.0,
+        "fps": delivered / wall_s if wall_s > 0 else 0.0,
         "period_ms": period_ns / 1e6,
         "frames_in_window": win.frames,
-        "delivered_in_window": len(got),
-        "delivered_fraction": len(got) / win.frames if win.frames else None,
+        "delivered_in_window": delivered,
+        "delivered_fraction": delivered / win.frames if win.frames else None,
+        # runs of equal images in the window of which some were lost (which ones is unknown)
+        "ambiguous_runs": sum(1 for run in lossy if any(in_window(sends[i]) for i in range(run.start, run.stop))),
         "window_s": wall_s,
         "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
         "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,

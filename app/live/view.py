@@ -2,7 +2,7 @@
 controller mode, and hand controls (transform gizmo, nudge buttons, width and force) for recording in
 simulation.
 
-It runs its own viser server (its own port, loopback by default) and three threads of its own:
+It runs its own viser server (its own port, loopback by default) and threads of its own:
 
 * ``live-images`` sends each new wrist-camera frame (downscaled to ``wrist_display_width_px``), the 3D
   scene (at ``scene_rate_hz``) and the plot and status text (at ``plot_rate_hz``);
@@ -20,7 +20,8 @@ With ``thread_nice`` > 0 these threads run that many nice steps below the thread
 on busy cores the simulation (and a recorder) come first. The image threads wait on the camera and the tactile
 sensor for their next frame (``Device.read``: always the newest frame, never a backlog); everything else is
 read with ``read_latest``, and the simulation's lock is waited for at most ``world_lock_timeout_s``. An image
-equal to the last one sent is not encoded or sent again. While no browser is connected the threads only look
+equal to the last one sent is not encoded again; it is sent again (its encoding reused) only with
+``resend_unchanged``, the default. While no browser is connected the threads only look
 for one every ``idle_poll_s``. The view commands the rig only while a person has switched on hand control on a
 simulated rig and the runtime is idle or recording a person's episode (no scripted operator, no rollout, no
 e-stop).
@@ -48,6 +49,7 @@ import viser
 
 from app.live.colormap import ForceDisplayRanges, colorize_grid
 from app.live.scene import MujocoScene, SceneConfig
+from farm_core.clock import Clock
 from farm_core.control.dual_mode import DualModeController
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import FarmError
@@ -241,6 +243,7 @@ class LiveView:
         #: pipeline that failed to build: the loaded one, which reads shear against the shipped pattern)
         self._sensor_pipelines: dict[str, Any] = {}
         self._pipeline_lock = threading.Lock()
+        self._sensor_build_lock = threading.Lock()
         self._loader: threading.Thread | None = None
         self._feats_cond = threading.Condition()
         self._feats_slot: tuple[Rig, TactileFrame] | None = None
@@ -555,11 +558,13 @@ class LiveView:
         return self.runtime.rig
 
     def _push(
-        self, handle: viser.GuiImageHandle, stream: str, img: npt.NDArray[Any], capture_ns: int, now_ns: int
+        self, handle: viser.GuiImageHandle, stream: str, img: npt.NDArray[Any], capture_ns: int, clock: Clock
     ) -> bool:
-        """Send ``img`` on ``stream``; with ``resend_unchanged`` off, not when it equals the last one sent."""
-        # taken before the update is queued: viser's loop may deliver it before the setter returns
-        queued_ns = time.monotonic_ns()
+        """Send ``img``, captured at ``capture_ns`` on ``clock`` (the rig's), on ``stream``; with
+        ``resend_unchanged`` off, not when it equals the last one sent."""
+        # both clocks read together, before the update is queued: viser's loop may deliver it before the
+        # setter returns
+        now_ns, queued_ns = clock.now_ns(), time.monotonic_ns()
         last = self._last_pushed.get(stream)
         if last is not None and last.shape == img.shape and np.array_equal(last, img):
             if not self.config.resend_unchanged:
@@ -597,7 +602,7 @@ class LiveView:
         w = self.config.wrist_display_width_px
         if img.shape[1] > w:
             img = cv2.resize(img, (w, round(img.shape[0] * w / img.shape[1])), interpolation=cv2.INTER_AREA)
-        self._push(self._wrist, "wrist", img, cam.t_ns, rig.clock.now_ns())
+        self._push(self._wrist, "wrist", img, cam.t_ns, rig.clock)
 
     # -- force ------------------------------------------------------------------------------------------
     def _ensure_loader(self) -> None:
@@ -657,22 +662,30 @@ class LiveView:
             return pipe
         with self._pipeline_lock:
             own = self._sensor_pipelines.get(reference.digest)
-        if own is None:  # only the FEATS thread builds, so no two builds race
-            from farm_core.force.estimator import shared_estimator
-            from farm_core.force.pipeline import TactileForcePipeline
-
-            try:
-                est = shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
-                own = TactileForcePipeline(est)
-            except Exception as err:  # the shipped pattern's shear beats no force at all
-                log.warning("live view: FEATS with the sensor's marker reference failed (%s): shipped one used", err)
-                own = pipe
-                self.force_source = ForceSource(
-                    "feats", f"FEATS estimate ({self._weights.name}; the sensor's marker reference failed: {err})"
-                )
-            with self._pipeline_lock:
-                self._sensor_pipelines[reference.digest] = own
+        if own is None:
+            with self._sensor_build_lock:  # one build per sensor, whichever FEATS worker asks first
+                with self._pipeline_lock:
+                    own = self._sensor_pipelines.get(reference.digest)
+                if own is None:
+                    own = self._build_sensor_pipeline(pipe, reference)
+                    with self._pipeline_lock:
+                        self._sensor_pipelines[reference.digest] = own
         return own
+
+    def _build_sensor_pipeline(self, pipe: Any, reference: Any) -> Any:
+        """The shared estimator registered to ``reference``, or ``pipe`` (and ``force_source`` says why)."""
+        from farm_core.force.estimator import shared_estimator
+        from farm_core.force.pipeline import TactileForcePipeline
+
+        try:
+            est = shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
+            return TactileForcePipeline(est)
+        except Exception as err:  # the shipped pattern's shear beats no force at all
+            log.warning("live view: FEATS with the sensor's marker reference failed (%s): shipped one used", err)
+            self.force_source = ForceSource(
+                "feats", f"FEATS estimate ({self._weights.name}; the sensor's marker reference failed: {err})"
+            )
+            return pipe
 
     def force_of(
         self, frame: TactileFrame, rig: Rig | None = None
@@ -695,7 +708,7 @@ class LiveView:
         if rig is None:
             return
         if frame.image is not None and self.server.get_clients():
-            self._push(self._tactile, "tactile", frame.image, frame.t_ns, rig.clock.now_ns())
+            self._push(self._tactile, "tactile", frame.image, frame.t_ns, rig.clock)
         self._ensure_loader()
         with self._pipeline_lock:
             pipe = self._pipeline
@@ -711,7 +724,24 @@ class LiveView:
                     th.start()
             return
         grid, fz, source = self.force_of(frame, rig)
-        self._apply_force(rig, frame, grid, fz, source)
+        self._apply_in_order(rig, frame, grid, fz, source)
+
+    def _apply_in_order(
+        self,
+        rig: Rig,
+        frame: TactileFrame,
+        grid: npt.NDArray[np.float64] | None,
+        fz: float | None,
+        source: str,
+    ) -> None:
+        """:meth:`_apply_force`, unless a newer frame was shown meanwhile (then the frame counts as skipped)."""
+        with self._apply_lock:
+            if self._applied_t_ns is not None and frame.t_ns <= self._applied_t_ns:
+                with self._feats_cond:
+                    self.feats_skipped += 1
+                return
+            self._applied_t_ns = frame.t_ns
+            self._apply_force(rig, frame, grid, fz, source)
 
     def _feats_loop(self) -> None:
         self._deprioritise()
@@ -724,12 +754,7 @@ class LiveView:
             rig, frame = job
             try:
                 grid, fz, source = self.force_of(frame, rig)
-                with self._apply_lock:
-                    if self._applied_t_ns is not None and frame.t_ns <= self._applied_t_ns:
-                        self.feats_skipped += 1  # another worker showed a newer frame meanwhile
-                        continue
-                    self._applied_t_ns = frame.t_ns
-                    self._apply_force(rig, frame, grid, fz, source)
+                self._apply_in_order(rig, frame, grid, fz, source)
             except Exception:
                 log.exception("live view FEATS update failed")
                 self._stop.wait(1.0)
@@ -753,13 +778,12 @@ class LiveView:
             if self.config.resend_unchanged or last is None or not np.array_equal(last, grid):
                 self._last_grid = grid
                 sx, sy, nz = colorize_grid(grid, self.config.force_ranges)
-                now_ns = rig.clock.now_ns()
                 for handle, name, img in (
                     (self._fx, "shear_x", sx),
                     (self._fy, "shear_y", sy),
                     (self._fz, "normal_z", nz),
                 ):
-                    self._push(handle, name, img, frame.t_ns, now_ns)
+                    self._push(handle, name, img, frame.t_ns, rig.clock)
             else:
                 for name in ("shear_x", "shear_y", "normal_z"):
                     self._mark_unchanged(name)

@@ -130,7 +130,8 @@ class OpenVinoRunner:
     def _compile(self, u8: bool) -> Any:
         """A new infer request for float NCHW tensors, or (``u8``) for uint8 NHWC crops scaled in the graph."""
         ov = self._ov
-        model = self._model.clone()
+        with self._cond:  # callers compile concurrently; the converted model is cloned one at a time
+            model = self._model.clone()
         if u8:
             from openvino.preprocess import PrePostProcessor
 

@@ -32,9 +32,11 @@ def view(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveView]:
         RigConfig(name="sim", kind="sim", sim={"realtime": True, "camera_width": 212, "camera_height": 120})
     )
     rig.connect()
-    v = LiveView(
-        RigOnlyRuntime(rig), LiveViewConfig(port=0, feats_weights=tmp_path_factory.mktemp("w") / "none.safetensors")
+    # software WebGL on 2 cores: the page decodes only the images that change (as the browser tests run)
+    config = LiveViewConfig(
+        port=0, feats_weights=tmp_path_factory.mktemp("w") / "none.safetensors", resend_unchanged=False
     )
+    v = LiveView(RigOnlyRuntime(rig), config)
     try:
         yield v
     finally:
