@@ -429,8 +429,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             deadline = time.monotonic() + 180.0
             while "while FEATS loads" in view.force_source.detail and time.monotonic() < deadline:
                 time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
-            for v in arrivals.values():
-                v.clear()
             recording = _BenchRecording(rig, args.task) if args.record else None
             feats = _feats_counts(view, recording)
             during = " while recording" if recording is not None else ""
@@ -479,8 +477,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     # they showed (a 25 Hz source reads 25 +- a frame over the window here)
                     received_fps=len(got) / elapsed,
                     received=len(got),
-                    # updates received that no recorded send explains (0 unless the view's record overflowed)
-                    unmatched=matching.unmatched,
+                    # updates received in the window that no recorded send explains (0 unless the view's
+                    # record overflowed)
+                    unmatched=sum(1 for t in matching.unmatched_ns if t >= start_ns),
                     # samples whose image equalled the one the client already showed (not sent unless
                     # resend_unchanged)
                     unchanged_fps=len(same) / elapsed,

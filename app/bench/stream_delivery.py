@@ -46,12 +46,13 @@ class Run:
 
 @dataclass(frozen=True)
 class Matching:
-    """What :func:`match_arrivals` found: the deliveries (oldest first), the runs of equal images, and the
-    arrivals no recorded send explains (sent before the view's record begins)."""
+    """What :func:`match_arrivals` found: the deliveries (oldest first), the runs of equal images, and when
+    the arrivals no recorded send explains arrived (the image a panel starts with; a send that left the
+    view's bounded record)."""
 
     deliveries: list[Delivery]
     runs: list[Run]
-    unmatched: int
+    unmatched_ns: list[int]
 
 
 def _runs(sends: Sequence[SentImage]) -> list[Run]:
@@ -67,27 +68,29 @@ def _runs(sends: Sequence[SentImage]) -> list[Run]:
 def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int]]) -> Matching:
     """Pair received updates with the sends they carried.
 
-    ``sends`` are in the order the view queued them; ``arrivals`` are ``(arrival_ns, key)`` in the order the
-    client received them. A connection delivers one stream's updates in order and may drop an older update
-    that had not gone out yet when a newer one replaced it, never reorder them, so the arrivals are an
-    in-order subsequence of the sends. Each arrival is first placed in a run of equal images (the latest one
-    with its key that keeps the order and was queued before it arrived). Within a run whose every send
-    arrived, the k-th arrival is the k-th send; within a run that lost some, which ones arrived is unknown,
-    and the arrivals go to the oldest sends that keep the order, so their latency is never understated.
+    ``sends`` are in the order the view queued them; ``arrivals`` are ``(arrival_ns, key)`` in the order
+    the client received them, all since the client connected (a run of equal images that began earlier
+    would otherwise look as if it had lost its first images). A connection delivers one stream's updates in
+    order and may drop an older update that had not gone out yet when a newer one replaced it, never
+    reorder them, so the arrivals are an in-order subsequence of the sends. Each arrival is first placed in
+    a run of equal images (the latest one with its key that keeps the order and was queued before it
+    arrived). Within a run whose every send arrived, the k-th arrival is the k-th send; within a run that
+    lost some, which ones arrived is unknown, and the arrivals go to the oldest sends that keep the order,
+    so their latency is never understated.
     """
     runs = _runs(sends)
     run_of = np.empty(len(sends), dtype=np.int64)
     for r, run in enumerate(runs):
         run_of[run.start : run.stop] = r
     placed: list[list[int]] = [[] for _ in runs]  # arrival times per run, oldest first after the reversal
-    unmatched = 0
+    unmatched: list[int] = []
     j = len(sends) - 1
     for arrival_ns, key in reversed(arrivals):
         i = j
         while i >= 0 and (sends[i].key != key or sends[i].sent_ns > arrival_ns):
             i -= 1
         if i < 0:
-            unmatched += 1  # leave the pointer where it was: the next arrival may still match
+            unmatched.append(arrival_ns)  # leave the pointer where it was: the next arrival may still match
             continue
         placed[int(run_of[i])].append(arrival_ns)
         j = i - 1
@@ -103,6 +106,7 @@ def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int
             k += 1
         out_runs.append(Run(run.start, run.stop, len(times)))
     deliveries.sort(key=lambda d: d.arrival_ns)
+    unmatched.reverse()
     return Matching(deliveries, out_runs, unmatched)
 
 

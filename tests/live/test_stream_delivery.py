@@ -21,7 +21,7 @@ def test_arrivals_are_matched_in_order_and_a_dropped_update_is_skipped() -> None
     sends = [_send(0, 1), _send(40, 2), _send(80, 3), _send(120, 4)]
     # update 2 was replaced by update 3 before it went out
     m = match_arrivals(sends, [(10 * MS, 1), (95 * MS, 3), (130 * MS, 4)])
-    assert m.unmatched == 0
+    assert m.unmatched_ns == []
     assert [d.sent.key for d in m.deliveries] == [1, 3, 4]
     assert [d.arrival_ns for d in m.deliveries] == [10 * MS, 95 * MS, 130 * MS]
     assert all(d.exact for d in m.deliveries) and [r.arrived for r in m.runs] == [1, 0, 1, 1]
@@ -46,7 +46,7 @@ def test_an_arrival_no_send_explains_is_counted_and_takes_nothing() -> None:
     sends = [_send(0, 1), _send(40, 2)]
     # key 9 was never recorded; key 2 "arriving" before it was sent cannot be that send
     m = match_arrivals(sends, [(5 * MS, 1), (20 * MS, 2), (41 * MS, 9), (50 * MS, 2)])
-    assert m.unmatched == 2
+    assert m.unmatched_ns == [20 * MS, 41 * MS]
     assert [(d.sent.key, d.arrival_ns) for d in m.deliveries] == [(1, 5 * MS), (2, 50 * MS)]
 
 
