@@ -97,9 +97,9 @@ class IdleSnapshot:
 
 class RigOnlyRuntime:
     """A bare rig seen as an idle lab runtime: the live view of a rig without the lab (``farm bench
-    stream``, a rig on a workbench)."""
+    stream``, a rig on a workbench; None: no rig yet)."""
 
-    def __init__(self, rig: Rig) -> None:
+    def __init__(self, rig: Rig | None) -> None:
         self.rig: Rig | None = rig
 
     def snapshot(self) -> IdleSnapshot:
@@ -250,7 +250,8 @@ class LiveView:
         self._feats_threads: list[threading.Thread] = []
         #: estimates sent and the controller stepped in capture order, the newest frame's last
         self._apply_lock = threading.Lock()
-        self._applied_t_ns: int | None = None
+        #: the rig and capture time of the frame shown last (a rig of another activity has its own clock)
+        self._applied: tuple[Rig, int] | None = None
         #: tactile frames FEATS had no time for (a newer frame replaced them before a worker was free, or a
         #: worker finished a frame after a newer one had been shown)
         self.feats_skipped = 0
@@ -736,11 +737,11 @@ class LiveView:
     ) -> None:
         """:meth:`_apply_force`, unless a newer frame was shown meanwhile (then the frame counts as skipped)."""
         with self._apply_lock:
-            if self._applied_t_ns is not None and frame.t_ns <= self._applied_t_ns:
+            if self._applied is not None and self._applied[0] is rig and frame.t_ns <= self._applied[1]:
                 with self._feats_cond:
                     self.feats_skipped += 1
                 return
-            self._applied_t_ns = frame.t_ns
+            self._applied = (rig, frame.t_ns)
             self._apply_force(rig, frame, grid, fz, source)
 
     def _feats_loop(self) -> None:

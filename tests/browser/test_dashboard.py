@@ -5,6 +5,7 @@ and see its progress, open a deployment run, and see the viser live view. Screen
 from __future__ import annotations
 
 import base64
+import contextlib
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -118,39 +119,56 @@ def test_record_episode_with_the_scripted_expert(page: Page, served: Served, sho
 
 def test_by_hand_keys_discard_redo_and_stop(page: Page, served: Served, shots: Path) -> None:
     """A person's episode: the live view is embedded; left arrow discards and starts the next, Escape stops."""
-    page.get_by_test_id("nav-record").click()
-    expect(page.get_by_test_id("session-select")).not_to_have_value("")
-    page.get_by_test_id("operator").select_option("human")
-    expect(page.get_by_test_id("record-hint")).to_be_visible()
-    page.get_by_test_id("episode-start").click()
-    expect(page.get_by_test_id("rig-state")).to_have_text("recording")
-    _expect_ok(page, "starting a person's episode", "record-error")
-    first = int(re.search(r"recording episode #(\d+)", page.get_by_test_id("record-status").inner_text()).group(1))  # type: ignore[union-attr]
-    expect(page.get_by_test_id("record-viser-frame")).to_be_visible()
-    # the embedded view may take the focus while it loads: let it load, then give the focus back to the
-    # dashboard the way an operator does, and see the page say that its keys are active
-    viser = page.frame_locator("[data-testid=record-viser-frame]")
-    expect(viser.locator("canvas").first).to_be_attached(timeout=120_000)
-    # into the view: the page's keys are off, and it says so (the click waits on the view's renderer to
-    # hit-test it, which under a heavily loaded host took over a minute)
-    page.get_by_test_id("record-viser-frame").click(timeout=SLOW_UNDER_LOAD_MS)
-    expect(page.get_by_test_id("record-keys")).to_contain_text("keys go to the live view")
-    page.get_by_test_id("record-keys").click()
-    expect(page.get_by_test_id("record-keys")).to_contain_text("active")
-    # the keys act once the start request has finished, as the buttons show (a key pressed while a request
-    # is in flight is ignored, so one press never runs two commands)
-    expect(page.get_by_test_id("episode-discard")).to_be_enabled()
-    page.keyboard.press("ArrowLeft")  # discard and redo
-    # discarding stops the recorder and starts the next episode's world and recorder: slow under load
-    expect(page.get_by_test_id("record-status")).to_contain_text(
-        f"recording episode #{first + 1}", timeout=SLOW_UNDER_LOAD_MS
-    )
-    _expect_ok(page, "discard and redo with the left-arrow key", "record-error")
-    expect(page.get_by_test_id("episode-stop")).to_be_enabled()
-    page.keyboard.press("Escape")  # stop: kept, marked incomplete
-    expect(page.get_by_test_id("rig-state")).to_have_text("idle", timeout=SLOW_UNDER_LOAD_MS)
-    expect(page.get_by_test_id("record-status")).to_contain_text(f"episode #{first + 1} incomplete")
-    _expect_ok(page, "stop with Escape", "record-error")
+    try:
+        page.get_by_test_id("nav-record").click()
+        expect(page.get_by_test_id("session-select")).not_to_have_value("")
+        page.get_by_test_id("operator").select_option("human")
+        expect(page.get_by_test_id("record-hint")).to_be_visible()
+        page.get_by_test_id("episode-start").click()
+        expect(page.get_by_test_id("rig-state")).to_have_text("recording")
+        _expect_ok(page, "starting a person's episode", "record-error")
+        first = int(re.search(r"recording episode #(\d+)", page.get_by_test_id("record-status").inner_text()).group(1))  # type: ignore[union-attr]
+        expect(page.get_by_test_id("record-viser-frame")).to_be_visible()
+        # the embedded view may take the focus while it loads: let it load, then give the focus back to the
+        # dashboard the way an operator does, and see the page say that its keys are active
+        viser = page.frame_locator("[data-testid=record-viser-frame]")
+        expect(viser.locator("canvas").first).to_be_attached(timeout=120_000)
+        # into the view: the page's keys are off, and it says so (the click waits on the view's renderer to
+        # hit-test it, which under a heavily loaded host took over a minute)
+        page.get_by_test_id("record-viser-frame").click(timeout=SLOW_UNDER_LOAD_MS)
+        expect(page.get_by_test_id("record-keys")).to_contain_text("keys go to the live view")
+        page.get_by_test_id("record-keys").click()
+        expect(page.get_by_test_id("record-keys")).to_contain_text("active")
+        # the keys act once the start request has finished, as the buttons show (a key pressed while a request
+        # is in flight is ignored, so one press never runs two commands)
+        expect(page.get_by_test_id("episode-discard")).to_be_enabled()
+        page.keyboard.press("ArrowLeft")  # discard and redo
+        # discarding stops the recorder and starts the next episode's world and recorder: slow under load
+        expect(page.get_by_test_id("record-status")).to_contain_text(
+            f"recording episode #{first + 1}", timeout=SLOW_UNDER_LOAD_MS
+        )
+        _expect_ok(page, "discard and redo with the left-arrow key", "record-error")
+        expect(page.get_by_test_id("episode-stop")).to_be_enabled()
+        page.keyboard.press("Escape")  # stop: kept, marked incomplete
+        expect(page.get_by_test_id("rig-state")).to_have_text("idle", timeout=SLOW_UNDER_LOAD_MS)
+        expect(page.get_by_test_id("record-status")).to_contain_text(f"episode #{first + 1} incomplete")
+        _expect_ok(page, "stop with Escape", "record-error")
+        page.get_by_test_id("operator").select_option("expert")
+    except BaseException:
+        with contextlib.suppress(Exception):  # the step's own failure is the one to report
+            _stop_a_leftover_episode(page)
+        raise
+
+
+def _stop_a_leftover_episode(page: Page) -> None:
+    """After a failed step, stop an episode still recording, as an operator would, and go back to the
+    scripted expert, so that the tests after this one start from an idle rig (a person's episode is kept,
+    marked incomplete)."""
+    if page.get_by_test_id("rig-state").inner_text().strip() == "recording":
+        stop = page.get_by_test_id("episode-stop")
+        expect(stop).to_be_enabled(timeout=SLOW_UNDER_LOAD_MS)
+        stop.click()
+        expect(page.get_by_test_id("rig-state")).to_have_text("idle", timeout=SLOW_UNDER_LOAD_MS)
     page.get_by_test_id("operator").select_option("expert")
 
 

@@ -267,3 +267,21 @@ def test_the_server_setting_chooses_whether_unchanged_images_are_sent(monkeypatc
         assert view.config.resend_unchanged is False and view.config.host == "127.0.0.1"
     finally:
         view.close()
+
+
+def test_force_estimates_are_shown_in_capture_order_per_rig(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker that finishes an older frame after a newer one was shown is skipped; a rig of another
+    activity has its own clock, so its frames are shown although their times are earlier."""
+    from farm_core.devices.samples import TactileFrame
+
+    view = LiveView(RigOnlyRuntime(None), LiveViewConfig(port=0, use_feats=False))
+    shown: list[tuple[str, int]] = []
+    monkeypatch.setattr(view, "_apply_force", lambda rig, frame, *rest: shown.append((rig, frame.t_ns)))
+    try:
+        lab, rollout = "lab rig", "rollout rig"
+        for rig, t_ns in ((lab, 80), (lab, 40), (lab, 120), (rollout, 5), (rollout, 45), (lab, 200)):
+            view._apply_in_order(rig, TactileFrame(t_ns=t_ns, image=None), None, None, "none")  # type: ignore[arg-type]
+        assert shown == [(lab, 80), (lab, 120), (rollout, 5), (rollout, 45), (lab, 200)]
+        assert view.feats_skipped == 1
+    finally:
+        view.close()
