@@ -70,6 +70,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -296,6 +297,7 @@ class SimWorld:
         self._rt_stop = threading.Event()
         self._rt_error: BaseException | None = None
         self.realtime_overruns = 0
+        self._publication_log: deque[tuple[str, int, int]] | None = None
         self._auto_rt_rate: float | None = None
         self._n_devices = 0
         self._force_buf = np.zeros(6)
@@ -397,6 +399,9 @@ class SimWorld:
                     p.next_ns = now + p.period_ns
                 p.started = True
                 p.fn(now)
+                log = self._publication_log
+                if log is not None:
+                    log.append((p.name, now, time.monotonic_ns()))
 
     def _advance_mocap(self) -> bool:
         """Move the impedance set point (mocap) toward the target at bounded speed; True while moving."""
@@ -545,6 +550,15 @@ class SimWorld:
     def add_reset_hook(self, fn: ResetHook) -> HookHandle:
         """Call ``fn(world, rng)`` in :meth:`reset` after the home state is set, before ``mj_forward``."""
         return self._add("reset", fn)
+
+    def log_publications(self, maxlen: int = 100_000) -> deque[tuple[str, int, int]]:
+        """From now on, keep ``(publisher name, sim ns, host monotonic ns)`` of the latest ``maxlen``
+        publications: when each sample was made on the host (its publisher had returned), for benchmarks
+        that measure from capture. Idempotent: the same log is returned."""
+        with self.lock:
+            if self._publication_log is None:
+                self._publication_log = deque(maxlen=maxlen)
+            return self._publication_log
 
     def add_publisher(self, rate_hz: float, fn: Publisher, name: str = "publisher") -> HookHandle:
         """Call ``fn(t_ns)`` after the first step and then every ``1/rate_hz`` of sim time."""

@@ -12,7 +12,8 @@ within the window, whichever samples they showed (a 25 Hz stream reads 25 +- a f
 window starts). The view sends every sample's image by default (``LiveViewConfig.resend_unchanged``), so
 that a constant force image is still delivered at the sensor's rate; with ``--skip-unchanged`` it sends
 only images that changed (``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``:
-received + unchanged). The targets are checked on ``fps`` and on latency from capture to arrival
+received + unchanged). Capture is when the simulation made the sample (``SimWorld.log_publications``).
+The targets are checked on ``fps`` and on latency from capture to arrival
 (``targets``), and also on ``current_fps`` (``targets_on_current_images``).
 ``thread_cpu_cores`` breaks the process's CPU down by thread name.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
@@ -265,6 +266,7 @@ class ExpertDemo:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.rig = sim_recording_rig(self.env, settings)
+        self._published = self.env.world.log_publications()
 
     def start(self) -> ExpertDemo:
         self._thread = threading.Thread(target=self._run, name="expert-demo", daemon=True)
@@ -280,6 +282,12 @@ class ExpertDemo:
         i = max(0, bisect.bisect_right([a[0] for a in anchors], sim_ns) - 1)
         sim0, wall0 = anchors[i]
         return wall0 + (sim_ns - sim0)
+
+    def published_ns_of(self, device: str) -> Callable[[int], int | None]:
+        """A lookup of the host monotonic time (ns) at which the simulation made ``device``'s sample of a
+        sim time (None for a time it made none at, or one older than its log), as the log stood when called."""
+        times = {sim_ns: host_ns for name, sim_ns, host_ns in list(self._published) if name == device}
+        return times.get
 
     def _anchor(self, sim_ns: int) -> tuple[int, int]:
         anchor = (sim_ns, time.monotonic_ns())
@@ -469,7 +477,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 # the window's samples: captured from the start on, and a period before the end at the latest
                 # (so the last one was certainly captured while the bench measured)
                 window = (dev_start_ns, dev_end_ns - period_ns)
-                stream = delivery_in_window(matching, sends, period_ns, window, demo.wall_ns_of)
+                made = demo.published_ns_of(device.name)
+                stream = delivery_in_window(matching, sends, period_ns, window, demo.wall_ns_of, made)
                 got = [t for t, _key in arrivals[name] if start_ns <= t <= end_ns]
                 same = [t for t in unchanged if start_ns <= t <= end_ns]
                 stream.update(

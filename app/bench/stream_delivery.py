@@ -145,6 +145,7 @@ def delivery_in_window(
     period_ns: int,
     device_window_ns: tuple[int, int],
     wall_ns_of: Callable[[int], int],
+    made_ns_of: Callable[[int], int | None] | None = None,
 ) -> dict[str, Any]:
     """The samples of one stream captured in ``device_window_ns`` (device clock) and which reached the client.
 
@@ -156,10 +157,12 @@ def delivery_in_window(
     equal images that lost some, the losses count against the window's samples first, since which ones
     arrived is unknown. ``fps`` is the grid points delivered over the wall time the window's samples span:
     the source's rate when every sample arrives and the source keeps real time, and lower by every sample
-    lost or skipped and by the wall time the source lost. Latency runs from capture on the host clock (the
-    time the view sent it, less the sample's age on the device clock then) to arrival;
-    ``p95_latency_from_schedule_ms`` runs from the real-time schedule instead, so it also holds how late a
-    source that lagged captured.
+    lost or skipped and by the wall time the source lost. Latency runs from capture on the host clock to
+    arrival: ``made_ns_of`` gives when the source made the sample of a device time (a simulated sensor's
+    publication), and without it (or for a time it does not know) the view's own reading stands in, the
+    time it sent the sample less the sample's age on the device clock then, which a simulation that runs
+    ahead in steps makes up to a step too early. ``p95_latency_from_schedule_ms`` runs from the real-time
+    schedule instead, so it also holds how late a source that lagged captured.
     """
     lo_dev, hi_dev = device_window_ns
     inside = [s for s in sends if lo_dev <= s.capture_device_ns <= hi_dev]
@@ -177,7 +180,12 @@ def delivery_in_window(
         from_lossy += max(0, run.arrived - outside)
     delivered = min(win.frames, len(slots) + from_lossy)
     wall_s = (wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns)) / 1e9
-    lat = [(d.arrival_ns - d.sent.capture_host_ns) / 1e6 for d in got]
+
+    def captured_ns(s: SentImage) -> int:
+        made = made_ns_of(s.capture_device_ns) if made_ns_of is not None else None
+        return made if made is not None else s.capture_host_ns
+
+    lat = [(d.arrival_ns - captured_ns(d.sent)) / 1e6 for d in got]
     # the same from the real-time schedule: adds how late a source that lagged captured the sample
     late = [(d.arrival_ns - wall_ns_of(d.sent.capture_device_ns)) / 1e6 for d in got]
     return {

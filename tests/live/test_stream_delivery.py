@@ -116,3 +116,12 @@ def test_losses_among_equal_images_count_against_the_window() -> None:
     res = delivery_in_window(m, sends, PERIOD, (980 * MS, 3600 * MS), lambda t: t)
     assert res["frames_in_window"] == 66 and res["ambiguous_runs"] == 1
     assert res["delivered_in_window"] == 33 + 28
+
+
+def test_latency_runs_from_when_the_source_made_the_sample_where_known() -> None:
+    sends, m = _stream(60)
+    window = (1000 * MS, 3000 * MS)
+    made = {s.capture_device_ns: s.capture_device_ns - 12 * MS for s in sends[30:50]}  # made 12 ms earlier
+    res = delivery_in_window(m, sends, PERIOD, window, lambda t: t, made.get)
+    # 20 of the window's 50 samples were made 12 ms before the view's reading; the rest fall back to it
+    assert res["p50_latency_ms"] == pytest.approx(30.0) and res["p95_latency_ms"] == pytest.approx(42.0)

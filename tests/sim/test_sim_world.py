@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -53,6 +55,23 @@ def test_publishers_fire_at_their_rate() -> None:
     assert np.allclose(np.diff(stamps), 20_000_000)
     world.step_for(0.5, publish=False)
     assert len(stamps) in (50, 51)
+
+
+def test_publications_are_logged_with_their_host_time_once_asked() -> None:
+    world = SimWorld()
+    fast: list[int] = []
+    world.add_publisher(50.0, fast.append, name="fast")
+    world.add_publisher(10.0, lambda t: None, name="slow")
+    world.step_for(0.2)
+    log = world.log_publications()
+    assert not log and world.log_publications() is log  # nothing from before; one log
+    before = time.monotonic_ns()
+    world.step_for(0.5)
+    names = [name for name, _, _ in log]
+    assert names.count("fast") in (25, 26) and names.count("slow") in (5, 6)
+    assert [t for name, t, _ in log if name == "fast"] == fast[-names.count("fast") :]
+    hosts = [h for _, _, h in log]
+    assert hosts == sorted(hosts) and before <= hosts[0] <= hosts[-1] <= time.monotonic_ns()
 
 
 def test_gripper_closes_to_goal_and_springs_open_with_torque_off() -> None:
