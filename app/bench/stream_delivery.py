@@ -55,12 +55,13 @@ class Matching:
     unmatched_ns: list[int]
 
 
-def _runs(sends: Sequence[SentImage]) -> list[Run]:
-    out: list[Run] = []
+def _runs(sends: Sequence[SentImage]) -> list[tuple[int, int]]:
+    """``(start, stop)`` of each maximal run of equal keys in ``sends``."""
+    out: list[tuple[int, int]] = []
     start = 0
     for i in range(1, len(sends) + 1):
         if i == len(sends) or sends[i].key != sends[start].key:
-            out.append(Run(start, i, 0))
+            out.append((start, i))
             start = i
     return out
 
@@ -80,8 +81,8 @@ def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int
     """
     runs = _runs(sends)
     run_of = np.empty(len(sends), dtype=np.int64)
-    for r, run in enumerate(runs):
-        run_of[run.start : run.stop] = r
+    for r, (start, stop) in enumerate(runs):
+        run_of[start:stop] = r
     placed: list[list[int]] = [[] for _ in runs]  # arrival times per run, oldest first after the reversal
     unmatched: list[int] = []
     j = len(sends) - 1
@@ -96,15 +97,16 @@ def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int
         j = i - 1
     deliveries: list[Delivery] = []
     out_runs: list[Run] = []
-    for run, times in zip(runs, placed, strict=True):
+    for (start, stop), times in zip(runs, placed, strict=True):
         times.reverse()
-        k, exact = run.start, len(times) == run.stop - run.start
+        run = Run(start, stop, len(times))
+        k = start
         for t in times:  # in order; with every send arrived this is the k-th send for the k-th arrival
             while sends[k].sent_ns > t:
                 k += 1
-            deliveries.append(Delivery(sends[k], t, exact))
+            deliveries.append(Delivery(sends[k], t, run.exact))
             k += 1
-        out_runs.append(Run(run.start, run.stop, len(times)))
+        out_runs.append(run)
     deliveries.sort(key=lambda d: d.arrival_ns)
     unmatched.reverse()
     return Matching(deliveries, out_runs, unmatched)
@@ -173,11 +175,14 @@ def delivery_in_window(
 
     got = [d for d in matching.deliveries if in_window(d.sent)]
     slots = {(d.sent.capture_device_ns - win.lo_ns) // period_ns for d in got if d.exact}
-    lossy = [run for run in matching.runs if not run.exact]
-    from_lossy = 0
-    for run in lossy:
-        outside = sum(1 for i in range(run.start, run.stop) if not in_window(sends[i]))
-        from_lossy += max(0, run.arrived - outside)
+    from_lossy = ambiguous_runs = 0
+    for run in matching.runs:
+        if run.exact:
+            continue
+        inside_run = sum(1 for i in range(run.start, run.stop) if in_window(sends[i]))
+        outside_run = run.stop - run.start - inside_run
+        from_lossy += max(0, run.arrived - outside_run)
+        ambiguous_runs += int(inside_run > 0)
     delivered = min(win.frames, len(slots) + from_lossy)
     wall_s = (wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns)) / 1e9
 
@@ -195,7 +200,7 @@ def delivery_in_window(
         "delivered_in_window": delivered,
         "delivered_fraction": delivered / win.frames if win.frames else None,
         # runs of equal images in the window of which some were lost (which ones is unknown)
-        "ambiguous_runs": sum(1 for run in lossy if any(in_window(sends[i]) for i in range(run.start, run.stop))),
+        "ambiguous_runs": ambiguous_runs,
         "window_s": wall_s,
         "p50_latency_ms": float(np.percentile(lat, 50)) if lat else None,
         "p95_latency_ms": float(np.percentile(lat, 95)) if lat else None,
