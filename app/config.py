@@ -30,6 +30,12 @@ class Settings(BaseSettings):
         default=True,
         description="the live view sends every sample's image, also one equal to the last (LiveViewConfig)",
     )
+    feats_device: str = Field(
+        default="auto",
+        pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$",
+        description="torch device of the FEATS force estimator (auto: CUDA when present, else cpu; cuda; "
+        "cuda:N); farm_core reads the same variable (farm_core.force.estimator.feats_device)",
+    )
     rig: str = Field(default="sim", description="'sim' for the simulated rig, or a path to a rig TOML file")
     redis_url: str | None = Field(default=None, description="optional Redis for cross-process event fan-out")
     dashboard_dir: Path = Field(default=DEFAULT_DASHBOARD_DIR, description="built dashboard served at / when present")

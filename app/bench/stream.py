@@ -47,7 +47,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from app.bench.stream_delivery import delivery_in_window, match_arrivals
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
-from farm_core.force.estimator import default_threads
+from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
 
 #: the targets of issue 9 (one client, each image stream)
 TARGET_FPS = 25.0
@@ -75,6 +75,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="CPU threads of the view's FEATS estimator (default: the estimator's, the cores minus one)",
+    )
+    parser.add_argument(
+        "--feats-device",
+        default=None,
+        help="where the lab's FEATS estimator runs: auto, cpu, cuda or cuda:N (default: $FARM_FEATS_DEVICE, "
+        "else auto: CUDA when present)",
     )
     parser.add_argument(
         "--feats-workers",
@@ -408,6 +414,10 @@ def _cpu_by_thread_name(before: dict[int, float], after: dict[int, float], elaps
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.feats_device is not None:
+        feats_device(args.feats_device)  # a bad name fails here, before the simulation starts
+        # the process-wide choice, so that the view's estimator and the recorder's are one
+        os.environ[FEATS_DEVICE_ENV] = args.feats_device
     proc = psutil.Process()
     progress(f"scripted expert demonstrating '{args.task}' in real time")
     demo = ExpertDemo(args.task, args.camera_width, args.camera_height).start()
@@ -497,6 +507,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 )
                 streams[name] = stream
             force_source = view.force_source.detail
+            pipe = view.feats_pipeline
+            feats_on = str(pipe.estimator.device) if pipe is not None else None
         finally:
             if recording is not None:
                 recording.abandon()  # after an error before finish(): no recorder threads or folder left
@@ -525,6 +537,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "thread_nice": view_cfg.thread_nice,
         "feats_workers": view_cfg.feats_workers,
         "feats_threads": view_cfg.feats_threads or default_threads(),
+        "feats_device": feats_on,
         "streams": streams,
         "server_cpu_baseline_cores": base_cpu,
         "server_cpu_streaming_cores": view_cpu,

@@ -637,8 +637,9 @@ class LiveView:
                 else:
                     with self._pipeline_lock:
                         self._pipeline = pipe
-                    self.force_source = ForceSource("feats", f"FEATS estimate ({w.name})")
-                    log.info("live view: FEATS force estimate from %s", w)
+                    dev = pipe.estimator.device.type
+                    self.force_source = ForceSource("feats", f"FEATS estimate ({w.name}, {dev})")
+                    log.info("live view: FEATS force estimate from %s on %s", w, dev)
                     return
             self._stop.wait(self.config.weights_poll_s)
 

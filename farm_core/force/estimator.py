@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from farm_core.errors import DataError
+from farm_core.errors import ConfigurationError, DataError
 from farm_core.force.frame_estimates import FrameEstimates, shareable
 from farm_core.force.marker_reference import MarkerReference
 from farm_core.force.marker_shear import MarkerShear
@@ -219,6 +219,46 @@ def default_parallel_frames(threads: int) -> int:
     return max(1, ((os.cpu_count() or 1) - SPARE_CORES) // max(1, threads))
 
 
+#: environment variable naming the torch device of the lab's shared estimators (:func:`shared_estimator`:
+#: the recorder's, the live view's and the controller's): ``auto`` (the default), ``cpu``, ``cuda`` or
+#: ``cuda:N``
+FEATS_DEVICE_ENV = "FARM_FEATS_DEVICE"
+
+
+def feats_device(choice: str | None = None) -> torch.device:
+    """The torch device FEATS runs on for ``choice`` (None: ``$FARM_FEATS_DEVICE``, unset meaning ``auto``).
+
+    ``auto`` is CUDA when torch sees a GPU, else the CPU: on a lab machine with a GPU the network takes
+    about a millisecond there against tens of milliseconds on CPU cores that the simulation, the control
+    loop and the web server share. ``cuda`` (or ``cuda:N``) without such a GPU, or a name that is not a
+    device, raises :class:`ConfigurationError` naming the choices."""
+    raw = os.environ.get(FEATS_DEVICE_ENV, "auto") if choice is None else choice
+    name = raw.strip().lower()
+    if name in ("", "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError) as err:
+        raise ConfigurationError(
+            f"FEATS device '{raw}' is not a device: use auto, cpu, cuda or cuda:N ({FEATS_DEVICE_ENV})"
+        ) from err
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigurationError(
+            f"FEATS device '{raw}': FEATS runs on cpu or cuda, not {dev.type} ({FEATS_DEVICE_ENV})"
+        )
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigurationError(
+                f"FEATS device '{raw}': torch sees no CUDA GPU here; use auto or cpu ({FEATS_DEVICE_ENV})"
+            )
+        if dev.index is not None and dev.index >= count:
+            raise ConfigurationError(
+                f"FEATS device '{raw}': torch sees {count} CUDA GPU(s), cuda:0 to cuda:{count - 1} ({FEATS_DEVICE_ENV})"
+            )
+    return dev
+
+
 #: how many recent read-only frames an estimator remembers the estimates of: over a second of a 25 Hz
 #: sensor, the most the recorder's force stream lags the live view by on a loaded machine
 ESTIMATE_CACHE_FRAMES = 32
@@ -390,8 +430,9 @@ class ForceEstimator:
     def provenance(self) -> dict[str, Any]:
         """What the estimates come from, for an episode's metadata (JSON-ready): the weights file and its
         digest (None for a network built in memory), its config JSON's (normalisation, input stage, shear
-        gain) and a separate normalisation file's when one was given, the input stage, where shear comes
-        from, and the digest of the sensor's own marker reference (None: the shipped pattern)."""
+        gain) and a separate normalisation file's when one was given, the input stage, the device type and
+        backend the network ran on, where shear comes from, and the digest of the sensor's own marker
+        reference (None: the shipped pattern)."""
         stage = type(self.input_transform).__name__ if self.input_transform is not None else None
         return {
             "estimator": "FEATS",
@@ -399,6 +440,8 @@ class ForceEstimator:
             "weights_blake2b": None,
             **self.weights_source,
             "input_stage": stage,
+            "device": self.device.type,
+            "backend": self.backend,
             "shear": "marker dots" if self.shear is not None else "network",
             "marker_reference": self.marker_reference_digest if self.shear is not None else None,
         }
@@ -490,7 +533,7 @@ class ForceEstimator:
         return self.estimate_batch([frame], raw=raw)[0]
 
 
-_SHARED: dict[tuple[str, float, float, str | None, str, int | None, str | None], ForceEstimator] = {}
+_SHARED: dict[tuple[str, float, float, str | None, str, int | None, str | None, str], ForceEstimator] = {}
 _SHARED_LOCK = threading.Lock()
 
 
@@ -500,12 +543,15 @@ def shared_estimator(
     backend: str = DEFAULT_BACKEND,
     threads: int | None = None,
     marker_reference: MarkerReference | None = None,
+    device: str | None = None,
 ) -> ForceEstimator:
-    """The process's one CPU estimator for these weights (and the modification times of them and their
+    """The process's one estimator for these weights (and the modification times of them and their
     config JSON, which ``farm force calibrate-shear`` rewrites), normalisation,
-    backend, threads and sensor, loaded and warmed up on first use. ``marker_reference``: the sensor's own
-    no-contact pattern (:attr:`~farm_core.devices.interfaces.TactileSensor.marker_reference`), which the
-    marker shear then registers to (ignored by weights that read shear from the network).
+    backend, threads, sensor and device, loaded and warmed up on first use. ``marker_reference``: the
+    sensor's own no-contact pattern (:attr:`~farm_core.devices.interfaces.TactileSensor.marker_reference`),
+    which the marker shear then registers to (ignored by weights that read shear from the network).
+    ``device``: see :func:`feats_device` (None: ``$FARM_FEATS_DEVICE``, by default CUDA when present; a
+    CPU-only backend such as OpenVINO runs as :data:`CUDA_FALLBACK_BACKEND` there).
 
     The recorder (a new pipeline per episode), the live view and the controller share it, so the backend
     is built once per process rather than at every episode start (OpenVINO's conversion takes about two
@@ -519,11 +565,13 @@ def shared_estimator(
     digest = reference.digest if reference is not None else None
     cfg = checkpoint_config_path(p)
     cfg_mtime = cfg.stat().st_mtime if cfg.is_file() else -1.0
-    key = (str(p), mtime, cfg_mtime, str(Path(norm).resolve()) if norm is not None else None, backend, threads, digest)
+    dev = feats_device(device)
+    norm_key = str(Path(norm).resolve()) if norm is not None else None
+    key = (str(p), mtime, cfg_mtime, norm_key, backend, threads, digest, str(dev))
     with _SHARED_LOCK:
         est = _SHARED.get(key)
         if est is None:
-            est = ForceEstimator.load(p, norm, backend=backend, threads=threads)
+            est = ForceEstimator.load(p, norm, device=dev, backend=backend, threads=threads)
             if reference is not None:
                 est.set_marker_reference(reference.image)
             _SHARED[key] = est.warm_up()

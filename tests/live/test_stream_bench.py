@@ -7,6 +7,7 @@ import argparse
 
 from app.bench import stream as stream_bench
 from app.live.view import IMAGE_STREAMS
+from farm_core.force.estimator import feats_device
 
 
 def _args(**overrides: object) -> argparse.Namespace:
@@ -51,6 +52,8 @@ def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
     args = _args(seconds=3.0, record=True)
     res = stream_bench.run(args)
     assert res["force_source"].startswith("FEATS estimate")
+    # the view's estimator is the recorder's, on the device the lab picks (CUDA when present)
+    assert res["feats_device"] == str(feats_device())
     rec = res["recording"]
     assert rec["missing"] == [] and {"tactile", "force", "camera", "width"} <= set(rec["streams"])
     # the derived force stream may lag and skip frames on a loaded machine; the tactile frames are all kept
