@@ -104,17 +104,19 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
 def test_train_refuses_a_position_code_without_the_highpass_stage(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rc = main(["force", "train", "--out", str(tmp_path), "--position-code", "40", "--json"])
+    out = tmp_path / "new"
+    rc = main(["force", "train", "--out", str(out), "--position-code", "40", "--json"])
     assert rc == 2 and "--input-stage highpass" in capsys.readouterr().err
-    assert not (tmp_path / "sim_feats.safetensors").exists()
+    assert not out.exists()  # refused before anything is written
 
 
 def test_train_refuses_more_fresh_samples_per_step_than_the_batch(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rc = main(["force", "train", "--out", str(tmp_path), "--batch-size", "4", "--fresh-per-step", "5", "--json"])
+    out = tmp_path / "new"
+    rc = main(["force", "train", "--out", str(out), "--batch-size", "4", "--fresh-per-step", "5", "--json"])
     assert rc == 2 and "--fresh-per-step" in capsys.readouterr().err
-    assert not (tmp_path / "sim_feats.safetensors").exists()
+    assert not out.exists()  # refused before the pilot draw, and before the folder is made
 
 
 def test_evaluate_reports_the_errors_and_their_floor(capsys: pytest.CaptureFixture[str]) -> None:
@@ -134,9 +136,10 @@ def test_evaluate_reports_the_errors_and_their_floor(capsys: pytest.CaptureFixtu
 
 
 def test_train_refuses_channel_weights_that_weigh_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rc = main(["force", "train", "--out", str(tmp_path), "--channel-weights", "0", "0", "0", "--json"])
+    out = tmp_path / "new"
+    rc = main(["force", "train", "--out", str(out), "--channel-weights", "0", "0", "0", "--json"])
     assert rc == 2 and "--channel-weights" in capsys.readouterr().err
-    assert not (tmp_path / "sim_feats.safetensors").exists()
+    assert not out.exists()
 
 
 def test_bench_reports_speed_and_deviation(gelsight_fixtures: Path) -> None:

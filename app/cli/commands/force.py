@@ -243,16 +243,36 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`~farm_core.force.training.TrainConfig` fields the options set beyond the sizes, after
+    checking every option: bad input stops here, before anything is imported, drawn or written."""
+    if args.samples < args.batch_size or args.steps < 1:
+        raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
+    if args.position_code and args.input_stage != "highpass":
+        raise ConfigurationError("--position-code applies to --input-stage highpass only")
+    extra_cfg: dict[str, Any] = {"lr": args.lr} if args.lr else {}
+    if args.channel_weights is not None:
+        if any(w < 0 for w in args.channel_weights) or not any(w > 0 for w in args.channel_weights):
+            raise ConfigurationError("--channel-weights takes 3 non-negative numbers, not all 0")
+        extra_cfg["channel_weights"] = tuple(args.channel_weights)
+    if args.fresh_per_step is not None:
+        if not 0 <= args.fresh_per_step <= args.batch_size:
+            raise ConfigurationError("--fresh-per-step must be between 0 and --batch-size")
+        extra_cfg["fresh_per_step"] = args.fresh_per_step
+    if args.total_weight is not None:
+        if args.total_weight < 0:
+            raise ConfigurationError("--total-weight must be >= 0")
+        extra_cfg["total_weight"] = args.total_weight
+    return extra_cfg
+
+
 def _train(args: argparse.Namespace) -> int:
+    extra_cfg = _train_overrides(args)
     import torch
 
     from farm_core.force.estimator import ForceEstimator, save_checkpoint
     from farm_core.force.training import TrainConfig, evaluate, normalization_from_grids, train_feats
 
-    if args.samples < args.batch_size or args.steps < 1:
-        raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
-    if args.position_code and args.input_stage != "highpass":
-        raise ConfigurationError("--position-code applies to --input-stage highpass only")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,19 +295,6 @@ def _train(args: argparse.Namespace) -> int:
         pilot_imgs, pilot_grids = _draw_fn(args.seed + 1000)(300)
         norm = normalization_from_grids(pilot_grids)
         del pilot_imgs
-    extra_cfg: dict[str, Any] = {"lr": args.lr} if args.lr else {}
-    if args.channel_weights is not None:
-        if any(w < 0 for w in args.channel_weights) or not any(w > 0 for w in args.channel_weights):
-            raise ConfigurationError("--channel-weights takes 3 non-negative numbers, not all 0")
-        extra_cfg["channel_weights"] = tuple(args.channel_weights)
-    if args.fresh_per_step is not None:
-        if not 0 <= args.fresh_per_step <= args.batch_size:
-            raise ConfigurationError("--fresh-per-step must be between 0 and --batch-size")
-        extra_cfg["fresh_per_step"] = args.fresh_per_step
-    if args.total_weight is not None:
-        if args.total_weight < 0:
-            raise ConfigurationError("--total-weight must be >= 0")
-        extra_cfg["total_weight"] = args.total_weight
     cfg = TrainConfig(
         **extra_cfg,
         steps=args.steps,
