@@ -118,6 +118,10 @@ def fit_width_map(
     return WidthFitResult(wmap, n, rms, worst, span, r2)
 
 
+#: the fewest goals a width sweep has: its open and its closed end
+MIN_SWEEP_STEPS = 2
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """A slow closing sweep: ``steps`` goals from ``open_ticks`` to ``closed_ticks``, ``settle_s`` each."""
@@ -130,8 +134,8 @@ class SweepConfig:
 
 def sweep_goals(cfg: SweepConfig) -> list[int]:
     """The goal positions of the sweep, open to closed."""
-    if cfg.steps < 2:
-        raise CalibrationError("width sweep needs at least 2 steps")
+    if cfg.steps < MIN_SWEEP_STEPS:
+        raise CalibrationError(f"width sweep needs at least {MIN_SWEEP_STEPS} steps")
     return [round(v) for v in np.linspace(cfg.open_ticks, cfg.closed_ticks, cfg.steps)]
 
 

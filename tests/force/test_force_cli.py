@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -131,8 +132,54 @@ def test_evaluate_reports_the_errors_and_their_floor(capsys: pytest.CaptureFixtu
         assert res["fz_mae_n"] >= 0 and set(res["cell_rmse_n"]) == {"shear_x", "shear_y", "normal_z"}
         floors[look] = res["fz_mae_floor_fraction"]
     assert 0 < floors["nominal"] < floors["randomised"]
-    assert main(["force", "evaluate", "--samples", "0", "--json"]) == 2
-    assert "--samples" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:
+        main(["force", "evaluate", "--samples", "0", "--json"])
+    assert refused.value.code == 2 and "--samples" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "option",
+    [
+        ["--shear-samples", "5"],
+        ["--eval-samples", "0"],
+        ["--threads", "0"],
+        ["--steps", "0"],
+        ["--batch-size", "-1"],
+        ["--time-limit-s", "-1"],
+        ["--samples", "many"],
+    ],
+)
+def test_train_refuses_numbers_out_of_range_before_it_starts(
+    option: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each of these was accepted before and failed only after the training (the shear fit, the held-out
+    evaluation) or inside torch, with the weights already written or a traceback."""
+    out = tmp_path / "new"
+    with pytest.raises(SystemExit) as refused:
+        main(["force", "train", "--out", str(out), *option, "--json"])
+    assert refused.value.code == 2 and f"argument {option[0]}" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_train_refuses_init_weights_that_are_not_there(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "new"
+    rc = main(["force", "train", "--out", str(out), "--init", str(tmp_path / "missing.safetensors"), "--json"])
+    assert rc == 2 and "--init" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_calibrate_shear_refuses_an_empty_evaluation_and_leaves_the_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    weights = tmp_path / SIM_WEIGHTS.name
+    shutil.copy(SIM_WEIGHTS, weights)
+    shutil.copy(SIM_WEIGHTS.with_suffix(".json"), weights.with_suffix(".json"))
+    before = weights.with_suffix(".json").read_bytes()
+    for option in (["--eval-samples", "0"], ["--samples", "3"]):
+        with pytest.raises(SystemExit) as refused:
+            main(["force", "calibrate-shear", "--weights", str(weights), *option, "--json"])
+        assert refused.value.code == 2 and f"argument {option[0]}" in capsys.readouterr().err
+    assert weights.with_suffix(".json").read_bytes() == before  # the shear fit was not rewritten
 
 
 def test_train_refuses_channel_weights_that_weigh_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -19,8 +19,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from app.cli.arguments import int_at_least, non_negative_float, positive_float
 from app.cli.output import emit, progress
 from farm_core.calibration.flows import CalibrationFlow, make_flow
+from farm_core.calibration.hand_eye import HandEyeConfig
+from farm_core.calibration.width_fit import MIN_SWEEP_STEPS
 from farm_core.errors import ConfigurationError
 from farm_core.rig.rig import Rig, build_rig
 
@@ -35,25 +38,27 @@ def register(sub: Any) -> None:
 
     w = csub.add_parser("width", help="width<->motor fit from a slow closing sweep (ArUco markers 0 and 1)")
     _common(w)
-    w.add_argument("--steps", type=int, default=12, help="sweep steps (default 12)")
-    w.add_argument("--settle", type=float, default=0.5, help="seconds to settle at each step")
-    w.add_argument("--marker-size-m", type=float, default=0.012, help="side of the black marker square (m)")
+    w.add_argument("--steps", type=int_at_least(MIN_SWEEP_STEPS), default=12, help="sweep steps (default 12)")
+    w.add_argument("--settle", type=non_negative_float, default=0.5, help="seconds to settle at each step")
+    w.add_argument("--marker-size-m", type=positive_float, default=0.012, help="side of the black marker square (m)")
     w.add_argument("--offset-m", type=float, default=0.0, help="marker centre distance with the fingers closed (m)")
     w.add_argument("--yes", action="store_true", help="do not ask before closing the gripper")
     w.set_defaults(handler=run_width)
 
     h = csub.add_parser("hand-eye", help="OptiTrack frame -> robot base (Tsai), from arm/tracker pose pairs")
     _common(h)
-    h.add_argument("--poses", type=int, default=10, help="number of rest poses (default 10)")
+    h.add_argument(
+        "--poses", type=int_at_least(HandEyeConfig.min_poses), default=10, help="number of rest poses (default 10)"
+    )
     h.add_argument("--auto", action="store_true", help="capture every --interval seconds instead of on Enter")
-    h.add_argument("--interval", type=float, default=5.0)
+    h.add_argument("--interval", type=non_negative_float, default=5.0)
     h.set_defaults(handler=run_hand_eye)
 
     t = csub.add_parser(
         "tactile-reference", help="the tactile sensor's marker-dot pattern without contact (for the marker shear)"
     )
     _common(t)
-    t.add_argument("--frames", type=int, default=None, help="frames median-combined (default: one second)")
+    t.add_argument("--frames", type=int_at_least(1), default=None, help="frames median-combined (default: one second)")
     t.add_argument("--yes", action="store_true", help="capture at once instead of waiting for Enter")
     t.set_defaults(handler=run_tactile_reference)
 

@@ -9,16 +9,19 @@ action at step t is the synchronised state at step t+1). ``farm dataset export-l
 from __future__ import annotations
 
 import argparse
+import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from app.cli.arguments import int_at_least, positive_float
 from app.cli.output import emit, progress
 from farm_core.datasets.build import BuildConfig, build_dataset
 from farm_core.datasets.lerobot_export import ExportConfig, export_lerobot, verify_with_lerobot
 from farm_core.datasets.schema import VARIANTS
 from farm_core.datasets.store import open_dataset
 from farm_core.datasets.sync import SyncConfig
+from farm_core.errors import ConfigurationError
 
 
 def register(sub: Any) -> None:
@@ -29,7 +32,7 @@ def register(sub: Any) -> None:
     b.add_argument("--variant", required=True, choices=VARIANTS)
     b.add_argument("--episodes", required=True, type=Path, help="folder of recorded episodes (or one episode)")
     b.add_argument("--out", required=True, type=Path, help="dataset folder (gets dataset.zarr)")
-    b.add_argument("--subsample", type=int, default=1, help="keep every n-th synchronised step")
+    b.add_argument("--subsample", type=int_at_least(1), default=1, help="keep every n-th synchronised step")
     b.add_argument("--no-trim", action="store_true", help="keep idle starts and the tail after the last contact")
     b.add_argument("--force-source", choices=("auto", "feats", "gt"), default="auto")
     b.add_argument("--width-source", choices=("auto", "aruco", "gripper"), default="auto")
@@ -42,7 +45,7 @@ def register(sub: Any) -> None:
     e = dsub.add_parser("export-lerobot", help="export a dataset to the LeRobotDataset v3.0 layout")
     e.add_argument("--dataset", required=True, type=Path)
     e.add_argument("--out", required=True, type=Path)
-    e.add_argument("--fps", type=float, default=None, help="frame rate (default 25 Hz / sync subsampling)")
+    e.add_argument("--fps", type=positive_float, default=None, help="frame rate (default 25 Hz / sync subsampling)")
     e.add_argument("--overwrite", action="store_true")
     e.add_argument("--verify-with", default=None, help="python of an environment with lerobot: load the export with it")
     e.add_argument("--json", action="store_true", help="print one JSON object on standard output")
@@ -74,6 +77,12 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
+    if args.verify_with and shutil.which(args.verify_with) is None:
+        # before the export: with --overwrite it would already have replaced the old one
+        raise ConfigurationError(
+            f"--verify-with: '{args.verify_with}' is not a Python interpreter that can be run "
+            "(make lerobot-env builds .venv-lerobot/bin/python)"
+        )
     cfg = ExportConfig(fps=args.fps, overwrite=args.overwrite)
     progress(f"exporting {args.dataset} to LeRobotDataset v3.0 at {args.out}")
     result = export_lerobot(args.dataset, args.out, cfg)

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.arguments import positive_float
 from app.cli.output import emit, progress
 from farm_core.devices.base import Device
 from farm_core.errors import ConfigurationError, FarmError
@@ -28,7 +29,7 @@ from farm_core.rig.rig import build_rig
 def register(sub: Any) -> None:
     p = sub.add_parser("doctor", help="check every configured device and say what to fix")
     p.add_argument("--rig", default=os.environ.get("FARM_RIG", "sim"), help="'sim' or a rig TOML file")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds allowed per device (default 10)")
+    p.add_argument("--timeout", type=positive_float, default=10.0, help="seconds allowed per device (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
 

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.arguments import int_at_least, non_negative_float, positive_float, torch_device
 from app.cli.output import emit, progress
 from farm_core.datasets.schema import Variant
 from farm_core.errors import ConfigurationError, FarmError
@@ -62,12 +63,16 @@ def register(sub: Any) -> None:
     p = sub.add_parser("eval", help="evaluate a policy checkpoint on a simulated task")
     p.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder or `farm train` output folder")
     p.add_argument("--task", required=True, choices=TASKS)
-    p.add_argument("--rollouts", type=int, default=20, help="number of rollouts")
+    p.add_argument("--rollouts", type=int_at_least(1), default=20, help="number of rollouts")
     p.add_argument("--seed", type=int, default=0, help="seed of the first rollout (then +1 each)")
     p.add_argument("--out", type=Path, default=None, help="folder for traces, plots and summary.json")
     p.add_argument("--demos", type=Path, default=None, help="demonstrations when the checkpoint names no dataset")
-    p.add_argument("--max-seconds", type=float, default=None, help="cut rollouts after this much simulated time")
-    p.add_argument("--device", default=None, help="torch device for the policy (default: cuda if available)")
+    p.add_argument(
+        "--max-seconds", type=positive_float, default=None, help="cut rollouts after this much simulated time"
+    )
+    p.add_argument(
+        "--device", type=torch_device, default=None, help="torch device for the policy (default: cuda if available)"
+    )
     p.add_argument("--force-source", choices=("gt", "feats"), default=None, help="override the dataset's force source")
     p.add_argument("--width-source", choices=("aruco", "gripper"), default=None, help="override the width source")
     p.add_argument(
@@ -76,8 +81,10 @@ def register(sub: Any) -> None:
         default="env",
         help="env: one action per task-environment step; runner: the policy runner in stepped mode",
     )
-    p.add_argument("--latency", type=float, default=0.0, help="runner mode: simulated inference latency (s)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
+    p.add_argument(
+        "--latency", type=non_negative_float, default=0.0, help="runner mode: simulated inference latency (s)"
+    )
+    p.add_argument("--threads", type=int_at_least(1), default=None, help="torch CPU threads (default: torch's own)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)

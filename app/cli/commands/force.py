@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from app.cli.arguments import int_at_least, non_negative_float
 from app.cli.output import emit, progress
 from farm_core.errors import ConfigurationError, DataError
 
@@ -47,6 +48,9 @@ DEFAULT_THREADS = 2
 EVAL_SEED = 12345
 #: simulated presses the marker-shear gain is fitted on, and their seed (neither the training's nor EVAL_SEED)
 DEFAULT_SHEAR_SAMPLES = 400
+#: the fewest simulated presses the marker-shear gain is fitted on (one gain: a few presses already fit it,
+#: fewer leave it to the presses' noise)
+MIN_SHEAR_SAMPLES = 10
 SHEAR_SEED = 999
 
 
@@ -71,21 +75,23 @@ def register(sub: Any) -> None:
 
     tr = fsub.add_parser("train", help="train the FEATS network on simulated tactile data")
     tr.add_argument("--out", required=True, help="output folder for sim_feats.safetensors and sim_feats.json")
-    tr.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="distinct simulated training samples")
-    tr.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps")
+    tr.add_argument(
+        "--samples", type=int_at_least(1), default=DEFAULT_SAMPLES, help="distinct simulated training samples"
+    )
+    tr.add_argument("--steps", type=int_at_least(1), default=DEFAULT_STEPS, help="optimiser steps")
     tr.add_argument(
         "--fresh-per-step",
-        type=int,
+        type=int_at_least(0),
         default=None,
         help="newly drawn samples per step until --samples were drawn, the rest of the batch replayed"
         " (default: TrainConfig's; --batch-size: every step all new data)",
     )
-    tr.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE)
-    tr.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
-    tr.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch CPU threads")
+    tr.add_argument("--batch-size", type=int_at_least(1), default=DEFAULT_BATCH_SIZE)
+    tr.add_argument("--eval-samples", type=int_at_least(1), default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    tr.add_argument("--threads", type=int_at_least(1), default=DEFAULT_THREADS, help="torch CPU threads")
     tr.add_argument(
         "--time-limit-s",
-        type=float,
+        type=non_negative_float,
         default=DEFAULT_TIME_LIMIT_S,
         help="wall-time budget of the training (the schedule adapts; 0 = steps only)",
     )
@@ -118,7 +124,10 @@ def register(sub: Any) -> None:
         help="grey levels of the highpass stage's position ramps (0: none; only with --input-stage highpass)",
     )
     tr.add_argument(
-        "--shear-samples", type=int, default=DEFAULT_SHEAR_SAMPLES, help="presses the marker-shear gain is fitted on"
+        "--shear-samples",
+        type=int_at_least(MIN_SHEAR_SAMPLES),
+        default=DEFAULT_SHEAR_SAMPLES,
+        help="presses the marker-shear gain is fitted on",
     )
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
@@ -126,7 +135,7 @@ def register(sub: Any) -> None:
     ev = fsub.add_parser("evaluate", help="held-out errors of weights on simulated tactile data, and their floor")
     ev.add_argument("--weights", default=None, help="weights (.safetensors with its JSON, or FEATS); default: shipped")
     ev.add_argument("--norm", default=None, help="normalisation (FEATS .npy or JSON); default: next to weights")
-    ev.add_argument("--samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    ev.add_argument("--samples", type=int_at_least(1), default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
     ev.add_argument("--seed", type=int, default=EVAL_SEED, help="generator seed (default: the training's held-out)")
     ev.add_argument(
         "--look",
@@ -139,9 +148,14 @@ def register(sub: Any) -> None:
 
     cs = fsub.add_parser("calibrate-shear", help="fit the marker-motion shear of sim-trained weights")
     cs.add_argument("--weights", required=True, help="weights (.safetensors with its JSON config, updated in place)")
-    cs.add_argument("--samples", type=int, default=DEFAULT_SHEAR_SAMPLES, help="simulated presses to fit on")
+    cs.add_argument(
+        "--samples",
+        type=int_at_least(MIN_SHEAR_SAMPLES),
+        default=DEFAULT_SHEAR_SAMPLES,
+        help="simulated presses to fit on",
+    )
     cs.add_argument("--seed", type=int, default=SHEAR_SEED)
-    cs.add_argument("--eval-samples", type=int, default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
+    cs.add_argument("--eval-samples", type=int_at_least(1), default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
     cs.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     cs.set_defaults(handler=_calibrate_shear)
 
@@ -250,6 +264,8 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
         raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
     if args.position_code and args.input_stage != "highpass":
         raise ConfigurationError("--position-code applies to --input-stage highpass only")
+    if args.init and not Path(args.init).is_file():
+        raise DataError(f"--init: '{args.init}' does not exist (a .safetensors checkpoint with its JSON next to it)")
     extra_cfg: dict[str, Any] = {"lr": args.lr} if args.lr else {}
     if args.channel_weights is not None:
         if any(w < 0 for w in args.channel_weights) or not any(w > 0 for w in args.channel_weights):
@@ -379,8 +395,8 @@ def calibrate_marker_shear(weights: Path, samples: int, seed: int) -> dict[str, 
     from sim.tactile.dataset import TactileDataGenerator
     from sim.tactile.render import load_nocontact_rgb
 
-    if samples < 10:
-        raise ConfigurationError("--samples must be >= 10")
+    if samples < MIN_SHEAR_SAMPLES:
+        raise ConfigurationError(f"--samples must be >= {MIN_SHEAR_SAMPLES}")
     estimator = ForceEstimator.load(weights)
     estimator.shear = None  # the network's normal grid is what the shear is read against
     probe = MarkerShear.from_frame(load_nocontact_rgb(), 1.0)  # the simulated sensor's dot pattern

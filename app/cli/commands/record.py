@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from app.cli.arguments import int_at_least, positive_float
 from app.cli.output import emit, progress
 from farm_core.errors import ConfigurationError, FarmError
 from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderConfig, scan_episodes
@@ -33,14 +34,18 @@ def register(sub: Any) -> None:
     p = sub.add_parser("record", help="record demonstrations into raw episodes (MCAP + episode.json)")
     p.add_argument("--rig", default="sim", help="'sim' or a rig TOML file")
     p.add_argument("--task", required=True, help=f"task name ({', '.join(TASKS)})")
-    p.add_argument("--episodes", type=int, default=1, help="number of episodes to keep")
+    p.add_argument("--episodes", type=int_at_least(1), default=1, help="number of episodes to keep")
     p.add_argument("--operator", default="expert", help="'expert' (scripted, simulation) or a person's name")
     p.add_argument("--out", required=True, type=Path, help="folder of episodes (created)")
     p.add_argument("--seed", type=int, default=0, help="first task seed (simulation)")
-    p.add_argument("--seconds", type=float, default=20.0, help="episode length for non-expert operators (s)")
+    p.add_argument("--seconds", type=positive_float, default=20.0, help="episode length for non-expert operators (s)")
     p.add_argument("--keep-failed", action="store_true", help="keep expert episodes that fail the task")
-    p.add_argument("--max-seconds", type=float, default=None, help="cut expert episodes after this much simulated time")
-    p.add_argument("--max-attempts", type=int, default=None, help="expert attempts (default 2 x episodes + 2)")
+    p.add_argument(
+        "--max-seconds", type=positive_float, default=None, help="cut expert episodes after this much simulated time"
+    )
+    p.add_argument(
+        "--max-attempts", type=int_at_least(1), default=None, help="expert attempts (default 2 x episodes + 2)"
+    )
     p.add_argument("--no-force", action="store_true", help="do not run the FEATS estimator while recording")
     p.add_argument("--no-width", action="store_true", help="do not measure the ArUco width while recording")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")

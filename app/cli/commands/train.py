@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from app.cli.arguments import int_at_least, positive_float, torch_device
 from app.cli.output import emit
 from farm_core.datasets.schema import VARIANTS
 from farm_core.errors import ConfigurationError
@@ -31,15 +32,22 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder (metrics, checkpoints)")
     p.add_argument("--preset", default="smoke", choices=PRESETS, help="smoke: tiny network; paper: the paper's")
     p.add_argument(
-        "--steps", type=int, default=None, help="optimisation steps (preset default: smoke 300, paper 60000)"
+        "--steps",
+        type=int_at_least(1),
+        default=None,
+        help="optimisation steps (preset default: smoke 300, paper 60000)",
     )
-    p.add_argument("--batch-size", type=int, default=None, help="batch size (preset default: smoke 16, paper 64)")
-    p.add_argument("--lr", type=float, default=None, help="peak learning rate (preset default)")
-    p.add_argument("--save-every", type=int, default=None, help="checkpoint every N steps (preset default)")
+    p.add_argument(
+        "--batch-size", type=int_at_least(1), default=None, help="batch size (preset default: smoke 16, paper 64)"
+    )
+    p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (preset default)")
+    p.add_argument("--save-every", type=int_at_least(1), default=None, help="checkpoint every N steps (preset default)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
-    p.add_argument("--workers", type=int, default=None, help="data-loader worker processes (default 0)")
+    p.add_argument("--workers", type=int_at_least(0), default=None, help="data-loader worker processes (default 0)")
     p.add_argument("--mixed-precision", choices=("no", "bf16"), default=None, help="bf16 autocast (default: no)")
-    p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
+    p.add_argument(
+        "--device", type=torch_device, default=None, help="torch device (default: cuda when present, else cpu)"
+    )
     p.add_argument("--no-resume", action="store_true", help="ignore checkpoints in --out and start from scratch")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
@@ -56,6 +64,11 @@ def run(args: argparse.Namespace) -> int:
     from farm_core.datasets.store import open_dataset
     from farm_core.policy.train import Trainer
 
+    if args.device is not None and args.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():  # before the output folder is made
+            raise ConfigurationError(f"--device {args.device}: torch sees no CUDA GPU here; use cpu")
     store = open_dataset(args.dataset)
     if store.variant != args.variant:
         raise ConfigurationError(
