@@ -131,3 +131,5 @@ RecorderFactory = Callable[[Rig, RecordingRequest, StopSignal], RecorderSession]
 OperatorFn = Callable[[Rig, RecordingRequest, RecorderSession, StopSignal], dict[str, Any]]
 #: runs rollout ``index`` of the request until done or until the signal is set
 RolloutFn = Callable[[Rig, RolloutRequest, int, StopSignal], RolloutResult]
+#: raises (UnavailableError) when ``rig`` cannot run the request's rollouts, before the run starts
+RolloutCheckFn = Callable[[Rig, RolloutRequest], None]

@@ -204,7 +204,9 @@ class Lab:
             rec = self.runtime.snapshot()
             if rec.episode_id is not None and s.get(Episode, rec.episode_id) in row.episodes:
                 raise ConflictError(f"session {session_id} is recording episode {rec.episode_id}; end it first")
-            row.closed_at = row.closed_at or utcnow()
+            if row.closed_at is not None:
+                raise ConflictError(f"session {session_id} is already closed")
+            row.closed_at = utcnow()
             self._audit(s, actor, "session.close", "session", row.id)
             return row
 
@@ -228,7 +230,6 @@ class Lab:
                 s.flush()
                 ep.path = str(self.data_dir / "episodes" / f"session-{session_id}" / f"episode-{ep.id}")
                 task_name = sess.task.name
-                self._audit(s, actor, "episode.start", "episode", ep.id)
             request = RecordingRequest(
                 episode_id=ep.id,
                 episode_dir=Path(ep.path),
@@ -245,6 +246,8 @@ class Lab:
                     if row is not None:
                         s.delete(row)
                 raise
+            # audited once it runs: a start that failed leaves no row an id reused later would inherit
+            self.audit(actor, "episode.start", "episode", ep.id)
             return ep
         finally:
             self._episode_lock.release()
@@ -305,48 +308,86 @@ class Lab:
             ep = s.get(Episode, episode_id)
             if ep is None:
                 raise NotFoundError(f"episode {episode_id} does not exist")
+            if ep.deleted_at is not None:
+                raise ConflictError(f"episode {episode_id} is in the trash; restore it to label it")
+            if ep.status not in (EpisodeStatus.saved, EpisodeStatus.incomplete):
+                raise ConflictError(f"episode {episode_id} is {ep.status}; only saved episodes are labelled")
+            if "notes" in fields and fields["notes"] is None:
+                raise InvalidRequestError("notes must be text (an empty string clears them), not null")
             if "success" in fields:
                 ep.success = fields["success"]
-            if "notes" in fields and fields["notes"] is not None:
+            if "notes" in fields:
                 ep.notes = fields["notes"]
             self._audit(s, actor, "episode.update", "episode", ep.id, {k: v for k, v in fields.items()})
             return ep
 
     def delete_episode(self, actor: str, episode_id: int) -> Episode:
-        """Move the episode's files to the trash and hide it; :meth:`restore_episode` undoes it."""
-        with self.db.session() as s:
-            ep = s.get(Episode, episode_id)
-            if ep is None:
-                raise NotFoundError(f"episode {episode_id} does not exist")
-            if ep.status == EpisodeStatus.recording:
-                raise ConflictError(f"episode {episode_id} is being recorded; save, discard or stop it first")
-            if ep.deleted_at is not None:
-                raise ConflictError(f"episode {episode_id} is already in the trash; restore it to undo")
-            if ep.path and Path(ep.path).exists():
-                trash = self.data_dir / "trash" / f"episode-{ep.id}-{utcnow().strftime('%Y%m%dT%H%M%S%f')}"
-                trash.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(ep.path, trash)
-                ep.trash_path = str(trash)
-            ep.deleted_at = utcnow()
-            self._audit(s, actor, "episode.delete", "episode", ep.id, {"trash": ep.trash_path})
-            return ep
+        """Move the episode's files to the trash and hide it; :meth:`restore_episode` undoes it. If the
+        database does not take the change, the files go back where the row says they are."""
+        moved: tuple[str, Path] | None = None
+        try:
+            with self.db.session() as s:
+                ep = s.get(Episode, episode_id)
+                if ep is None:
+                    raise NotFoundError(f"episode {episode_id} does not exist")
+                if ep.status == EpisodeStatus.recording:
+                    raise ConflictError(f"episode {episode_id} is being recorded; save, discard or stop it first")
+                if ep.deleted_at is not None:
+                    raise ConflictError(f"episode {episode_id} is already in the trash; restore it to undo")
+                building = s.scalars(
+                    select(Dataset.id).where(
+                        Dataset.status == DatasetStatus.building, Dataset.episodes.any(Episode.id == ep.id)
+                    )
+                ).all()
+                if building:
+                    raise ConflictError(
+                        f"episode {episode_id} is being built into dataset(s) {sorted(building)}; delete it "
+                        "once the build has finished"
+                    )
+                if ep.path and Path(ep.path).exists():
+                    trash = self.data_dir / "trash" / f"episode-{ep.id}-{utcnow().strftime('%Y%m%dT%H%M%S%f')}"
+                    trash.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(ep.path, trash)
+                    moved = (ep.path, trash)
+                    ep.trash_path = str(trash)
+                ep.deleted_at = utcnow()
+                self._audit(s, actor, "episode.delete", "episode", ep.id, {"trash": ep.trash_path})
+                return ep
+        except BaseException:
+            if moved is not None:  # the commit failed: the row still points at the episode's own folder
+                shutil.move(str(moved[1]), moved[0])
+            raise
 
     def restore_episode(self, actor: str, episode_id: int) -> Episode:
-        with self.db.session() as s:
-            ep = s.get(Episode, episode_id)
-            if ep is None:
-                raise NotFoundError(f"episode {episode_id} does not exist")
-            if ep.deleted_at is None:
-                raise ConflictError(f"episode {episode_id} is not in the trash")
-            if ep.trash_path and ep.path:
-                if Path(ep.path).exists():
-                    raise ConflictError(f"cannot restore episode {episode_id}: {ep.path} exists again")
-                Path(ep.path).parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(ep.trash_path, ep.path)
-            ep.trash_path = None
-            ep.deleted_at = None
-            self._audit(s, actor, "episode.restore", "episode", ep.id)
-            return ep
+        """Undo :meth:`delete_episode`: the files back from the trash, the episode listed again (if the
+        database does not take the change, the files go back to the trash the row names)."""
+        moved: tuple[str, str] | None = None
+        try:
+            with self.db.session() as s:
+                ep = s.get(Episode, episode_id)
+                if ep is None:
+                    raise NotFoundError(f"episode {episode_id} does not exist")
+                if ep.deleted_at is None:
+                    raise ConflictError(f"episode {episode_id} is not in the trash")
+                if ep.trash_path and ep.path:
+                    if Path(ep.path).exists():
+                        raise ConflictError(f"cannot restore episode {episode_id}: {ep.path} exists again")
+                    if not Path(ep.trash_path).exists():
+                        raise ConflictError(
+                            f"cannot restore episode {episode_id}: its files are no longer in the trash "
+                            f"({ep.trash_path})"
+                        )
+                    Path(ep.path).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(ep.trash_path, ep.path)
+                    moved = (ep.trash_path, ep.path)
+                ep.trash_path = None
+                ep.deleted_at = None
+                self._audit(s, actor, "episode.restore", "episode", ep.id)
+                return ep
+        except BaseException:
+            if moved is not None:
+                shutil.move(moved[1], moved[0])
+            raise
 
     def episode_mcap(self, episode_id: int) -> Path:
         ep = self.get_episode(episode_id)
@@ -374,9 +415,13 @@ class Lab:
         check_variant(variant)
         with self.db.session() as s:
             q = select(Episode).where(Episode.status == EpisodeStatus.saved, Episode.deleted_at.is_(None))
+            if episode_ids and session_id is not None:
+                raise InvalidRequestError("give episode_ids or session_id, not both")
             if episode_ids:
                 q = q.where(Episode.id.in_(list(episode_ids)))
             elif session_id is not None:
+                if s.get(DemoSession, session_id) is None:
+                    raise NotFoundError(f"session {session_id} does not exist")
                 q = q.where(Episode.session_id == session_id)
             else:
                 raise InvalidRequestError("name the episodes: give episode_ids or session_id")
@@ -483,6 +528,11 @@ class Lab:
             if ds.status != DatasetStatus.ready or not ds.path:
                 raise ConflictError(f"dataset {dataset_id} is {ds.status}; train once its build has succeeded")
             v = check_variant(variant or ds.variant)
+            if v != ds.variant:
+                raise InvalidRequestError(
+                    f"dataset {dataset_id} is a '{ds.variant}' dataset: train variant '{ds.variant}' on it, "
+                    f"or build a '{v}' dataset"
+                )
             job = Job(kind=JobKind.train, dataset_id=ds.id, params={"variant": v, "preset": preset, "steps": steps})
             s.add(job)
             s.flush()
@@ -554,8 +604,12 @@ class Lab:
         """Register a checkpoint folder trained elsewhere (safetensors + JSON config)."""
         if "\x00" in path:
             raise InvalidRequestError("checkpoint path must not contain NUL characters")
-        folder = Path(path).expanduser().resolve()
-        if not find_checkpoints(folder) or folder not in find_checkpoints(folder):
+        try:
+            folder = Path(path).expanduser().resolve()
+            found = find_checkpoints(folder)
+        except (OSError, RuntimeError) as err:  # no such user for ~name, a name too long, no permission
+            raise InvalidRequestError(f"checkpoint path '{path}' cannot be read: {err}") from None
+        if not found or folder not in found:
             raise InvalidRequestError(f"{folder} is not a checkpoint folder (needs *.safetensors and a JSON config)")
         if variant is not None:
             check_variant(variant)

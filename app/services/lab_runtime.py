@@ -437,7 +437,8 @@ class LabRuntime:
     ) -> None:
         """Run the deployment run's rollouts one after another on the control thread."""
         with self._command():
-            self._require(RuntimeState.idle)
+            rig = self._require(RuntimeState.idle)
+            self.adapters.rollout_check(rig, request)  # before the state changes or the run is marked
             ro = _Rollouts(request=request, stop=StopSignal())
             with self._state_lock:
                 self._rollouts = ro

@@ -31,6 +31,7 @@ from app.services.adapters import (
     RecorderFactory,
     RecorderSession,
     RecordingRequest,
+    RolloutCheckFn,
     RolloutFn,
     RolloutRequest,
     RolloutResult,
@@ -285,10 +286,22 @@ def _checkpoint_rollout(request: RolloutRequest, index: int, stop: StopSignal) -
     )
 
 
-def default_rollout(rig: Rig, request: RolloutRequest, index: int, stop: StopSignal) -> RolloutResult:
-    """One rollout of the run's policy (simulation: in a fresh task world with automatic success)."""
+def default_rollout_check(rig: Rig, request: RolloutRequest) -> None:
+    """What :func:`default_rollout` needs, checked before a run starts: a simulated rig, and the run's
+    checkpoint folder (policy ``checkpoint``) still on disk."""
     if not rig.is_sim:
         raise UnavailableError("rollouts on the real rig need the deployment runner (not wired in this build)")
+    expert = request.policy in ("expert", "expert-binary")
+    if not expert and (request.checkpoint_path is None or not Path(request.checkpoint_path).is_dir()):
+        raise UnavailableError(
+            f"the run's checkpoint folder {request.checkpoint_path} is not there (moved or deleted?): "
+            "register it again and create a new run"
+        )
+
+
+def default_rollout(rig: Rig, request: RolloutRequest, index: int, stop: StopSignal) -> RolloutResult:
+    """One rollout of the run's policy (simulation: in a fresh task world with automatic success)."""
+    default_rollout_check(rig, request)
     try:
         if request.policy in ("expert", "expert-binary"):
             return _expert_rollout(request, index, stop)
@@ -352,3 +365,4 @@ class RuntimeAdapters:
     recorder: RecorderFactory = default_recorder
     operator: OperatorFn = default_operator
     rollout: RolloutFn = default_rollout
+    rollout_check: RolloutCheckFn = default_rollout_check

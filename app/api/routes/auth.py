@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, HTTPException
+from sqlalchemy import update
 
 from app.api.deps import LabDep, TokenDep, require_login_token
 from app.api.errors import error_responses
@@ -19,9 +20,18 @@ router = APIRouter(prefix="/auth", tags=["auth"], responses=error_responses(401)
 def exchange_login_token(lab: LabDep, login: VerifiedToken) -> TokenOut:
     """Use up the one-time login token and mint an api token named after it."""
     with lab.db.session() as s:
+        # used up only if nobody else did meanwhile: two requests with one token get one API token
+        claimed = s.execute(
+            update(ApiToken).where(ApiToken.id == login.id, ApiToken.used_at.is_(None)).values(used_at=utcnow())
+        )
+        if getattr(claimed, "rowcount", 0) != 1:
+            raise HTTPException(
+                status_code=401,
+                detail="this login token has been used already; ask for a new login URL",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
         row = s.get(ApiToken, login.id)
         assert row is not None
-        row.used_at = utcnow()
         name = f"{row.name} (login)"
         secret = create_token(s, name)
     lab.audit(name, "auth.login", "token", login.id)

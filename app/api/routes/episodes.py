@@ -71,14 +71,15 @@ def get_episode(episode_id: IdPath, lab: LabDep, token: TokenDep) -> EpisodeOut:
     return EpisodeOut.model_validate(lab.get_episode(episode_id))
 
 
-@router.patch("/{episode_id}", response_model=EpisodeOut, responses=error_responses(404))
+@router.patch("/{episode_id}", response_model=EpisodeOut, responses=error_responses(404, 409, 422))
 def update_episode(episode_id: IdPath, body: EpisodeUpdate, lab: LabDep, token: TokenDep) -> EpisodeOut:
-    """Set the success label and/or the notes (only the fields sent change)."""
+    """Set the success label and/or the notes (only the fields sent change) of a saved or incomplete episode
+    that is not in the trash (409 otherwise)."""
     fields = body.model_dump(exclude_unset=True)
     return EpisodeOut.model_validate(lab.update_episode(token.name, episode_id, fields))
 
 
-@router.put("/{episode_id}/label", response_model=EpisodeOut, responses=error_responses(404))
+@router.put("/{episode_id}/label", response_model=EpisodeOut, responses=error_responses(404, 409))
 def label_episode(episode_id: IdPath, body: EpisodeLabel, lab: LabDep, token: TokenDep) -> EpisodeOut:
     """Label the episode a success (true), a failure (false), or clear the label (null)."""
     return EpisodeOut.model_validate(lab.update_episode(token.name, episode_id, {"success": body.success}))

@@ -39,7 +39,11 @@ export function EpisodesPage() {
           <tr><th>#</th><th>session</th><th>status</th><th>duration</th><th>label</th><th>notes</th><th /></tr>
         </thead>
         <tbody>
-          {(episodes.value ?? []).filter((e) => !e.deleted_at).map((e) => (
+          {(episodes.value ?? []).filter((e) => !e.deleted_at).map((e) => {
+            // the server labels only episodes that were kept (saved, or incomplete after a crash)
+            const kept = e.status === "saved" || e.status === "incomplete";
+            const why = kept ? undefined : `a ${e.status} episode takes no label or notes`;
+            return (
             <tr key={e.id} data-testid={`episode-${e.id}`}>
               <td>{e.id}</td>
               <td>{e.session_id}</td>
@@ -47,13 +51,15 @@ export function EpisodesPage() {
               <td>{e.duration_s !== null && e.duration_s !== undefined ? `${e.duration_s.toFixed(1)} s` : "-"}</td>
               <td>
                 <span data-testid={`label-${e.id}`}>{e.success === null || e.success === undefined ? "unlabelled" : e.success ? "success" : "failure"}</span>{" "}
-                <button data-testid={`label-success-${e.id}`} onClick={() => label(e, true)}>✓</button>
-                <button data-testid={`label-failure-${e.id}`} onClick={() => label(e, false)}>✗</button>
+                <button data-testid={`label-success-${e.id}`} disabled={!kept} title={why} onClick={() => label(e, true)}>✓</button>
+                <button data-testid={`label-failure-${e.id}`} disabled={!kept} title={why} onClick={() => label(e, false)}>✗</button>
               </td>
               <td>
                 <input
                   defaultValue={e.notes}
                   data-testid={`notes-${e.id}`}
+                  disabled={!kept}
+                  title={why}
                   onBlur={(ev) =>
                     act.run(() => call(api.PATCH("/api/v1/episodes/{episode_id}", { ...path(e.id), body: { notes: ev.target.value } })))
                   }
@@ -75,7 +81,8 @@ export function EpisodesPage() {
                 </button>
               </td>
             </tr>
-          ))}
+            );
+          })}
         </tbody>
       </table>
     </section>
