@@ -75,3 +75,13 @@ def test_serve_refuses_a_missing_rig_file_and_a_bad_port_before_it_writes(
     err = capsys.readouterr().err
     assert rc == 2 and "port" in err and "Traceback" not in err
     assert not data.exists()  # no database, no token, no folder
+
+
+def test_eval_does_not_overwrite_an_earlier_evaluation(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "summary.json").write_text('{"success_rate": 0.8}')
+    rc = main(["eval", "--checkpoint", str(tmp_path / "ck"), "--task", "grape", "--out", str(out)])
+    assert rc == 2 and "earlier evaluation" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == '{"success_rate": 0.8}'
+    assert [p.name for p in out.iterdir()] == ["summary.json"]

@@ -159,8 +159,18 @@ def export_lerobot(dataset: str | Path, out: str | Path, config: ExportConfig | 
     cfg = config or ExportConfig()
     ds: Dataset = open_dataset(dataset)
     out_path = Path(out)
-    if out_path.exists() and any(out_path.iterdir()) and not cfg.overwrite:
-        raise DataError(f"{out_path} exists and is not empty: choose another --out or pass --overwrite")
+    dst = out_path.resolve()
+    for src in {Path(dataset).resolve(), Path(ds.path).resolve()}:  # the folder named and the store in it
+        if dst == src or dst in src.parents or src in dst.parents:
+            raise DataError(f"--out {out_path} overlaps the dataset {dataset}: export next to it, not into or over it")
+    if out_path.exists() and any(out_path.iterdir()):
+        if not cfg.overwrite:
+            raise DataError(f"{out_path} exists and is not empty: choose another --out or pass --overwrite")
+        if not (out_path / "meta" / "info.json").is_file():
+            raise DataError(
+                f"{out_path} is not a LeRobot export (no meta/info.json): --overwrite replaces only an earlier "
+                "export; choose another --out"
+            )
     if ds.n_episodes == 0:
         raise DataError(f"dataset {ds.path} has no episodes")
     subsample = int(ds.sync.get("subsample", 1) or 1)
@@ -171,12 +181,16 @@ def export_lerobot(dataset: str | Path, out: str | Path, config: ExportConfig | 
     tmp.mkdir(parents=True)
     try:
         summary = _export_into(ds, tmp, fps, cfg)
-        if out_path.exists():
-            shutil.rmtree(out_path)
-        os.replace(tmp, out_path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    # the earlier export is deleted only once the new one is in its place
+    old = out_path.with_name(f".{out_path.name}.old-{uuid.uuid4().hex[:8]}") if out_path.exists() else None
+    if old is not None:
+        os.replace(out_path, old)
+    os.replace(tmp, out_path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
     summary["path"] = str(out_path)
     return summary
 

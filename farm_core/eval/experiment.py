@@ -81,6 +81,12 @@ TACTILE_JPEG_QUALITY = 95
 DEFAULT_CAMERA_SIZE = (848, 480)
 TASKS: tuple[str, ...] = ("plant", "grape", "screw")
 
+#: the manifest format of a ``farm reproduce`` folder
+EXPERIMENT_FORMAT = "farm-experiment/1"
+#: what an experiment folder holds that ``--restart`` discards
+EXPERIMENT_PRODUCTS = ("stages", "demos", "datasets", "train", "eval", "plots")
+
+
 #: success rates (%) and the screw W1 (N) the paper reports, per task and variant
 PAPER_SUCCESS_PCT: dict[str, dict[str, float]] = {
     "plant": {"farm": 95, "force-aware": 95, "tactile-aware": 65, "vision-only": 85},
@@ -835,7 +841,7 @@ class StageStore:
                 )
         else:
             self.manifest = {
-                "format": "farm-experiment/1",
+                "format": EXPERIMENT_FORMAT,
                 "profile": self.profile.to_dict(),
                 "fingerprint": fp,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -1197,9 +1203,24 @@ def write_experiment_plots(root: Path, profile: ExperimentProfile, results: Sequ
 
 
 def reset_experiment(out: str | Path) -> None:
-    """Discard an experiment folder's markers and products (``--restart``); other files are left alone."""
+    """Discard an experiment folder's markers and products (``--restart``); other files are left alone.
+
+    Only in a folder that is an experiment's (its ``manifest.json`` says :data:`EXPERIMENT_FORMAT`, or its
+    ``stages/`` markers are there when the manifest is damaged): anywhere else ``datasets/``, ``train/``
+    and the like may be someone's work, and :class:`ConfigurationError` leaves them alone."""
     root = Path(out)
-    for name in ("stages", "demos", "datasets", "train", "eval", "plots"):
+    present = [n for n in EXPERIMENT_PRODUCTS if (root / n).exists()]
+    if present:
+        try:
+            fmt = json.loads((root / "manifest.json").read_text()).get("format")
+        except (OSError, ValueError, AttributeError):
+            fmt = None
+        if fmt != EXPERIMENT_FORMAT and not (root / "stages").is_dir():
+            raise ConfigurationError(
+                f"--restart: {root} is not a `farm reproduce` folder (no {EXPERIMENT_FORMAT} manifest.json), so "
+                f"its {', '.join(present)} are left alone; give the --out of an experiment"
+            )
+    for name in EXPERIMENT_PRODUCTS:
         shutil.rmtree(root / name, ignore_errors=True)
     for name in ("manifest.json", "results.json", "report.md"):
         (root / name).unlink(missing_ok=True)

@@ -14,6 +14,7 @@ import copy
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -42,6 +43,8 @@ from farm_core.policy.ema import EMA
 log = logging.getLogger(__name__)
 
 METRICS_NAME = "metrics.jsonl"
+#: the summary of the last run that ``farm train`` writes into OUT
+RESULT_NAME = "train_result.json"
 
 
 def default_device() -> torch.device:
@@ -92,6 +95,30 @@ def autocast_context(cfg: TrainConfig, device: torch.device) -> AbstractContextM
     return nullcontext()
 
 
+#: the folder of ``OUT`` that earlier runs go to when a run starts over there (``--no-resume``)
+PREVIOUS_RUNS_DIR = "previous-runs"
+
+
+def archive_previous_run(out_dir: Path) -> Path | None:
+    """Move an earlier run's checkpoints, metrics and result summary in ``out_dir`` to
+    ``out_dir/previous-runs/<UTC time>/`` so that a run starting over there overwrites nothing; returns
+    that folder, or None when there was nothing to move."""
+    found = [p for p in (out_dir / "checkpoints", out_dir / METRICS_NAME, out_dir / RESULT_NAME) if p.exists()]
+    if not found:
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    dest = out_dir / PREVIOUS_RUNS_DIR / stamp
+    n = 1
+    while dest.exists():  # two restarts within a second
+        n += 1
+        dest = out_dir / PREVIOUS_RUNS_DIR / f"{stamp}-{n}"
+    dest.mkdir(parents=True)
+    for p in found:
+        os.replace(p, dest / p.name)  # same file system: a rename, nothing copied or lost half-way
+    log.info("started over in %s: the earlier run's files are in %s", out_dir, dest)
+    return dest
+
+
 class Trainer:
     """Trains ``policy_config`` on ``dataset`` into ``out_dir`` (resuming from its latest checkpoint).
 
@@ -139,8 +166,12 @@ class Trainer:
         )
         self.step = 0
         self.resumed_from: Path | None = None
+        #: where a run started over with ``resume=False`` moved the earlier run's files (None: nothing to move)
+        self.archived_to: Path | None = None
         if resume:
             self._maybe_resume()
+        else:
+            self.archived_to = archive_previous_run(self.out_dir)
 
     # ------------------------------------------------------------------ resume
     def _maybe_resume(self) -> None:
@@ -151,7 +182,8 @@ class Trainer:
         if saved_pcfg != self.pcfg:
             raise ConfigurationError(
                 f"{self.out_dir} holds a checkpoint of a different policy configuration ({folder.name}): "
-                "train into a new --out folder, or pass --no-resume to start over there"
+                "train into a new --out folder, or pass --no-resume to start over there (the earlier run is moved to "
+                f"{PREVIOUS_RUNS_DIR}/)"
             )
         step, ema_step, rng = load_training_state(
             folder, self.policy, self.ema_policy, self.optimizer, self.lr_scheduler

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from farm_core.datasets.build import BuildConfig, build_dataset
-from farm_core.datasets.lerobot_export import export_lerobot
+from farm_core.datasets.lerobot_export import ExportConfig, export_lerobot
 from farm_core.datasets.schema import (
     ACTION,
     ACTION_NAMES,
@@ -176,3 +176,16 @@ def test_lerobot_v3_export_layout(episodes: Path, tmp_path: Path) -> None:
     np.testing.assert_allclose(stats[STATE]["mean"], ds.stats[STATE].mean)
     with pytest.raises(DataError, match="not empty"):
         export_lerobot(tmp_path / "ds", out)
+    # --overwrite replaces an earlier export, and nothing that is not one: never the dataset itself
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(DataError, match="not a LeRobot export"):
+        export_lerobot(tmp_path / "ds", other, ExportConfig(overwrite=True))
+    for onto in (tmp_path / "ds", tmp_path / "ds" / "lerobot", tmp_path):
+        with pytest.raises(DataError, match="overlaps the dataset"):
+            export_lerobot(tmp_path / "ds", onto, ExportConfig(overwrite=True))
+    assert (other / "keep.txt").read_text() == "mine" and open_dataset(tmp_path / "ds").n_steps == ds.n_steps
+    export_lerobot(tmp_path / "ds", out, ExportConfig(overwrite=True))
+    assert json.loads((out / "meta/info.json").read_text()) == info
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no old or tmp left

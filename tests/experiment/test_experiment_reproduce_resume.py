@@ -85,3 +85,23 @@ def test_reproduce_resumes_after_interruption(tmp_path: Path) -> None:
 
     with pytest.raises(ConfigurationError, match="another profile"):
         run_experiment(replace(TINY, rollouts=2), out, backend, device="cpu")
+
+
+def test_restart_discards_only_an_experiment_folder(tmp_path: Path) -> None:
+    """``--restart`` pointed at a folder that is not an experiment's leaves its datasets alone."""
+    from farm_core.eval.experiment import EXPERIMENT_FORMAT, reset_experiment
+
+    lab = tmp_path / "lab-data"
+    (lab / "datasets" / "7").mkdir(parents=True)
+    (lab / "datasets" / "7" / "dataset.zarr").write_text("someone's dataset")
+    with pytest.raises(ConfigurationError, match="not a `farm reproduce` folder"):
+        reset_experiment(lab)
+    assert (lab / "datasets" / "7" / "dataset.zarr").read_text() == "someone's dataset"
+    exp = tmp_path / "exp"
+    (exp / "datasets").mkdir(parents=True)
+    (exp / "notes.txt").write_text("mine")
+    (exp / "manifest.json").write_text(json.dumps({"format": EXPERIMENT_FORMAT}))
+    reset_experiment(exp)
+    assert not (exp / "datasets").exists() and not (exp / "manifest.json").exists()
+    assert (exp / "notes.txt").read_text() == "mine"  # other files are left alone
+    reset_experiment(tmp_path / "empty")  # nothing there: nothing to refuse

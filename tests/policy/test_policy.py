@@ -359,6 +359,13 @@ def test_farm_train_command_trains_and_resumes(tmp_path: Path, capsys: pytest.Ca
     assert second["start_step"] == 2 and second["step"] == 3 and second["resumed_from"].endswith("step-0000002")
     assert main(["train", "--variant", "farm", "--dataset", str(ds_path), "--out", str(out), "--steps", "1"]) == 2
     assert "vision-only" in capsys.readouterr().err
+    # starting over there moves the earlier run aside: its checkpoints and metrics are kept, byte for byte
+    earlier = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main([*common, "--steps", "1", "--batch-size", "2", "--no-resume", "--json"]) == 0
+    third = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    moved = Path(third["earlier_run_moved_to"])
+    assert third["resumed_from"] is None and third["step"] == 1 and moved.parent == out / "previous-runs"
+    assert {p.relative_to(moved): p.read_bytes() for p in moved.rglob("*") if p.is_file()} == earlier
 
 
 def test_policy_benchmark_reports_every_key() -> None:

@@ -325,7 +325,18 @@ def evaluate_checkpoint(
     return result
 
 
+#: files in an ``--out`` folder that say it holds an earlier evaluation, which ``farm eval`` does not overwrite
+EVALUATION_FILES = ("summary.json", "evaluation.json")
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.out is not None:
+        earlier = [n for n in EVALUATION_FILES if (Path(args.out) / n).exists()]
+        if earlier:
+            raise ConfigurationError(
+                f"--out {args.out} holds an earlier evaluation ({', '.join(earlier)}): "
+                "choose another --out, or move that one away first"
+            )
     if args.threads is not None:
         import torch
 

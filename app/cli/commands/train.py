@@ -48,7 +48,11 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--device", type=torch_device, default=None, help="torch device (default: cuda when present, else cpu)"
     )
-    p.add_argument("--no-resume", action="store_true", help="ignore checkpoints in --out and start from scratch")
+    p.add_argument(
+        "--no-resume",
+        action="store_true",
+        help="start from scratch in --out (an earlier run there moves to OUT/previous-runs/)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
@@ -62,7 +66,7 @@ def _open_dataset(path: Path, n_obs_steps: int, horizon: int) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from farm_core.datasets.store import open_dataset
-    from farm_core.policy.train import Trainer
+    from farm_core.policy.train import RESULT_NAME, Trainer
 
     if args.device is not None and args.device.startswith("cuda"):
         import torch
@@ -98,10 +102,13 @@ def run(args: argparse.Namespace) -> int:
     )
     if trainer.resumed_from is not None:
         sys.stderr.write(f"resuming from {trainer.resumed_from} (step {trainer.step})\n")
+    if trainer.archived_to is not None:
+        sys.stderr.write(f"starting over: the earlier run's checkpoints and metrics are now in {trainer.archived_to}\n")
     result = trainer.run(progress=not args.no_progress)
     out = {"variant": args.variant, "preset": args.preset, "dataset": str(args.dataset), **result.to_dict()}
     out["resumed_from"] = str(trainer.resumed_from) if trainer.resumed_from else None
+    out["earlier_run_moved_to"] = str(trainer.archived_to) if trainer.archived_to else None
     out["batch_size"] = tcfg.batch_size
-    (Path(args.out) / "train_result.json").write_text(json.dumps(out, indent=2))
+    (Path(args.out) / RESULT_NAME).write_text(json.dumps(out, indent=2))
     emit(out, args.json)
     return 0
