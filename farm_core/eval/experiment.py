@@ -30,7 +30,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -42,6 +41,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from farm_core.atomic_files import write_json_atomic
 from farm_core.calibration.aruco_width import ArucoWidthConfig, ArucoWidthMeter
 from farm_core.datasets.schema import (
     ACTION,
@@ -804,11 +804,10 @@ class ExperimentBackend(Protocol):
 
 
 def write_json(path: Path, doc: Any) -> None:
-    """Atomic JSON write (temporary file, then rename)."""
+    """Atomic, synced JSON write (:func:`farm_core.atomic_files.write_json_atomic`): a stage marker or the
+    manifest is whole after a power cut, so a resumed run never takes a finished stage for an unfinished one."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=1, default=str))
-    os.replace(tmp, path)
+    write_json_atomic(path, doc, indent=1, allow_nan=True, default=str)
 
 
 StageHook = Callable[[str, str], None]

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from farm_core.atomic_files import write_json_atomic
 from farm_core.errors import DataError
 
 
@@ -67,7 +68,7 @@ def save_record(record: RolloutRecord, out_dir: str | Path, stem: str | None = N
     name = stem or f"rollout_{record.index:03d}"
     jpath = out / f"{name}.json"
     cpath = out / f"{name}.csv"
-    jpath.write_text(json.dumps(record.to_dict(), indent=1))
+    write_json_atomic(jpath, record.to_dict(), indent=1, allow_nan=True)
     with cpath.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["t_s", "force_n"])

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy.typing as npt
 
+from farm_core.atomic_files import write_json_atomic
 from farm_core.eval.plots import plot_force_ecdf, plot_force_trace
 from farm_core.eval.records import RolloutRecord, save_record
 from farm_core.eval.rollouts import EvalSummary, summarize
@@ -38,5 +38,5 @@ def write_evaluation(
         if any(len(v) for v in groups.values()):
             w1 = {label: summary.w1_n} if summary.w1_n is not None else None
             plot_force_ecdf(groups, out / "force_ecdf.png", w1_n=w1)
-    (out / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1))
+    write_json_atomic(out / "summary.json", summary.to_dict(), indent=1, allow_nan=True)
     return summary

@@ -28,6 +28,7 @@ from diffusers.optimization import get_scheduler
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
+from farm_core.atomic_files import write_text_atomic
 from farm_core.errors import ConfigurationError
 from farm_core.policy.checkpoint import (
     latest_training_checkpoint,
@@ -211,7 +212,7 @@ class Trainer:
                     kept.append(line)
             except (ValueError, KeyError, TypeError):
                 continue
-        path.write_text("".join(k + "\n" for k in kept))
+        write_text_atomic(path, "".join(k + "\n" for k in kept))  # the only copy of the records kept
 
     def _rng_state(self) -> dict[str, torch.Tensor]:
         rng = {"torch": torch.get_rng_state()}

@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from farm_core.atomic_files import write_json_atomic
 from farm_core.errors import DataError
 
 EPISODE_JSON = "episode.json"
@@ -95,27 +96,6 @@ class EpisodeMeta:
         streams = {k: StreamStats.from_dict(v) for k, v in d.get("streams", {}).items()}
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__ and k != "streams"}
         return cls(streams=streams, **known)
-
-
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` so that a reader sees the old or the new file, never a partial one."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def write_meta(folder: Path, meta: EpisodeMeta) -> None:

@@ -31,6 +31,7 @@ import numpy.typing as npt
 
 from app.cli.arguments import int_at_least, non_negative_float
 from app.cli.output import emit, progress
+from farm_core.atomic_files import write_json_atomic
 from farm_core.errors import ConfigurationError, DataError
 
 DEFAULT_SAMPLES = 12000
@@ -369,7 +370,7 @@ def _train(args: argparse.Namespace) -> int:
         metrics | fz_floor(ev_grids, nominal=False) | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
     )
     data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
-    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
     emit(
         {
             "weights": str(path),
@@ -412,7 +413,7 @@ def calibrate_marker_shear(weights: Path, samples: int, seed: int) -> dict[str, 
     cfg_path = checkpoint_config_path(weights)
     data = json.loads(cfg_path.read_text())
     data[MARKER_SHEAR_KEY] = entry | {"fit": {"samples": samples, "seed": seed, "generator": "sim.tactile.dataset"}}
-    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
     return data[MARKER_SHEAR_KEY]
 
 
@@ -432,7 +433,7 @@ def _calibrate_shear(args: argparse.Namespace) -> int:
     data = json.loads(cfg_path.read_text())
     # the recorded held-out errors now include the marker shear (its other entries, e.g. fp32's, stay)
     data["heldout"] = dict(data.get("heldout") or {}) | metrics | {"seed": EVAL_SEED}
-    cfg_path.write_text(json.dumps(data, indent=2) + "\n")
+    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
     emit(
         {
             "weights": str(weights),
