@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Annotated
 
-from pydantic import Field
+from pydantic import BeforeValidator, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 #: where the built dashboard lives (served as static files when present)
@@ -30,7 +31,7 @@ class Settings(BaseSettings):
         default=True,
         description="the live view sends every sample's image, also one equal to the last (LiveViewConfig)",
     )
-    feats_device: str = Field(
+    feats_device: Annotated[str, BeforeValidator(lambda v: str(v).strip().lower() or "auto")] = Field(
         default="auto",
         pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$",
         description="torch device of the FEATS force estimator (auto: CUDA when present, else cpu; cuda; "

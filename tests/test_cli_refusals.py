@@ -85,3 +85,23 @@ def test_eval_does_not_overwrite_an_earlier_evaluation(tmp_path: Path, capsys: p
     assert rc == 2 and "earlier evaluation" in capsys.readouterr().err
     assert (out / "summary.json").read_text() == '{"success_rate": 0.8}'
     assert [p.name for p in out.iterdir()] == ["summary.json"]
+
+
+def test_a_feats_device_torch_cannot_use_stops_serve_and_record_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app.config import Settings
+
+    monkeypatch.setenv("FARM_FEATS_DEVICE", " CPU ")
+    assert Settings().feats_device == "cpu"  # spelled as farm_core reads it
+    missing = f"cuda:{torch.cuda.device_count()}" if torch.cuda.is_available() else "cuda"
+    monkeypatch.setenv("FARM_FEATS_DEVICE", missing)
+    data, out = tmp_path / "data", tmp_path / "episodes"
+    assert main(["serve", "--data-dir", str(data), "--no-login-token"]) == 2
+    assert "CUDA GPU" in capsys.readouterr().err and not data.exists()
+    assert main(["record", "--task", "grape", "--out", str(out)]) == 2
+    assert "CUDA GPU" in capsys.readouterr().err and not out.exists()
+    monkeypatch.setenv("FARM_FEATS_DEVICE", "tpu")
+    assert main(["token", "list"]) == 2
+    err = capsys.readouterr().err
+    assert "feats_device" in err and "Traceback" not in err

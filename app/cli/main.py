@@ -70,6 +70,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FarmError as err:
         sys.stderr.write(f"farm {args.command}: error: {err}\n")
         return 2
+    except ValueError as err:
+        from pydantic import ValidationError
+
+        if not isinstance(err, ValidationError):
+            raise
+        # a FARM_* setting the server's Settings refuse (commands read them through app.config)
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
+        sys.stderr.write(f"farm {args.command}: error: bad setting (FARM_* variable): {problems}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130

@@ -188,7 +188,13 @@ def export_lerobot(dataset: str | Path, out: str | Path, config: ExportConfig | 
     old = out_path.with_name(f".{out_path.name}.old-{uuid.uuid4().hex[:8]}") if out_path.exists() else None
     if old is not None:
         os.replace(out_path, old)
-    os.replace(tmp, out_path)
+    try:
+        os.replace(tmp, out_path)
+    except BaseException:
+        if old is not None:  # the earlier export goes back where it was
+            os.replace(old, out_path)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     summary["path"] = str(out_path)

@@ -299,6 +299,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigurationError("--episodes must be >= 1")
     if args.task not in TASKS:
         raise ConfigurationError(f"unknown task '{args.task}' (expected one of {', '.join(TASKS)})")
+    if not args.no_force:
+        from farm_core.force.estimator import feats_device
+
+        feats_device()  # a FARM_FEATS_DEVICE torch cannot use stops here, not as episodes without FEATS force
     # episodes a crash left behind in --out are marked incomplete (their files are not touched)
     interrupted = (
         [m.episode_id for m in scan_episodes(args.out) if m.status == "incomplete"] if args.out.is_dir() else []

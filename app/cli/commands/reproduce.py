@@ -77,6 +77,9 @@ class SimBackend:
 
 
 def run(args: argparse.Namespace) -> int:
+    from farm_core.force.estimator import feats_device
+
+    feats_device()  # a FARM_FEATS_DEVICE torch cannot use stops the run here, not as demos without FEATS force
     overrides: dict[str, Any] = {}
     if args.tasks:
         overrides["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())

@@ -49,9 +49,13 @@ def _serve(args: argparse.Namespace) -> int:
         problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
         raise ConfigurationError(f"bad setting (option or FARM_* variable): {problems}") from None
     load_rig_config(settings.rig)  # a rig file that is missing or does not parse stops here, before any write
+    from farm_core.force.estimator import feats_device
+
+    feats_device(settings.feats_device)  # CUDA that torch does not see stops here, not at every recording
     # the job workers run `python -m app.cli.main ...`; make them see the same settings
     os.environ["FARM_DATA_DIR"] = str(settings.resolved_data_dir())
     os.environ["FARM_DATABASE_URL"] = settings.resolved_database_url()
+    os.environ["FARM_FEATS_DEVICE"] = settings.feats_device  # farm_core's estimators read it (and the workers')
     lab = build_lab(settings)
     if not args.no_login_token:
         from app.db.base import utcnow
