@@ -92,6 +92,9 @@ class Lab:
         self.python = python or sys.executable
         self.data_dir = settings.resolved_data_dir()
         self._episode_lock = threading.Lock()
+        #: taken by a delete and by a dataset build's selection, so that a delete sees every dataset that
+        #: is being built from the episode and a build never selects an episode being moved to the trash
+        self._trash_lock = threading.Lock()
         jobs.finishers[JobKind.dataset_build] = self._finish_dataset_build
         jobs.finishers[JobKind.train] = self._finish_training
 
@@ -324,6 +327,10 @@ class Lab:
     def delete_episode(self, actor: str, episode_id: int) -> Episode:
         """Move the episode's files to the trash and hide it; :meth:`restore_episode` undoes it. If the
         database does not take the change, the files go back where the row says they are."""
+        with self._trash_lock:
+            return self._delete_episode(actor, episode_id)
+
+    def _delete_episode(self, actor: str, episode_id: int) -> Episode:
         moved: tuple[str, Path] | None = None
         try:
             with self.db.session() as s:
@@ -413,6 +420,18 @@ class Lab:
     ) -> Dataset:
         """Create the dataset row and queue its build job (``farm dataset build``) in a worker process."""
         check_variant(variant)
+        with self._trash_lock:
+            return self._build_dataset(actor, name, variant, episode_ids, session_id, only_successful)
+
+    def _build_dataset(
+        self,
+        actor: str,
+        name: str,
+        variant: str,
+        episode_ids: Sequence[int] | None,
+        session_id: int | None,
+        only_successful: bool,
+    ) -> Dataset:
         with self.db.session() as s:
             q = select(Episode).where(Episode.status == EpisodeStatus.saved, Episode.deleted_at.is_(None))
             if episode_ids and session_id is not None:
