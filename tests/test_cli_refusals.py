@@ -105,3 +105,13 @@ def test_a_feats_device_torch_cannot_use_stops_serve_and_record_first(
     assert main(["token", "list"]) == 2
     err = capsys.readouterr().err
     assert "feats_device" in err and "Traceback" not in err
+
+
+def test_force_estimate_reads_a_missing_reference_before_the_model(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], gelsight_fixtures: Path
+) -> None:
+    image = str(gelsight_fixtures / "cuboid_10-2-284.png")
+    out = tmp_path / "picture.png"
+    rc = main(["force", "estimate", "--image", image, "--reference", str(tmp_path / "gone.png"), "--out", str(out)])
+    assert rc == 2 and "gone.png" in capsys.readouterr().err
+    assert not out.exists()

@@ -175,10 +175,11 @@ def _estimate(args: argparse.Namespace) -> int:
     from farm_core.force.preprocess import feats_crop
 
     image = _read_rgb(args.image)
+    reference = _read_rgb(args.reference) if args.reference else None  # read before the model loads
     estimator = ForceEstimator.load(args.weights or SIM_WEIGHTS, args.norm)
     crop = feats_crop(image) if args.raw else image
-    if args.reference:
-        estimator.set_marker_reference(_read_rgb(args.reference), raw=args.raw)
+    if reference is not None:
+        estimator.set_marker_reference(reference, raw=args.raw)
     est = estimator.estimate(crop)
     result: dict[str, Any] = {
         "image": args.image,
