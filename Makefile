@@ -74,7 +74,10 @@ lint: install
 typecheck: install
 	$(BIN)/mypy
 
-test: install frontend lint typecheck
+# the dashboard build and the static checks run side by side (on a fresh machine the cold mypy run alone
+# takes almost two minutes), then the suite
+test: install
+	$(MAKE) --jobs=2 --output-sync=target frontend lint typecheck
 	$(BIN)/pytest $(PYTEST_ARGS)
 
 clean:
