@@ -75,9 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         if not isinstance(err, ValidationError):
             raise
-        # a FARM_* setting the server's Settings refuse (commands read them through app.config)
+        # a setting (an option or a FARM_* variable) the server's Settings refuse
         problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
-        sys.stderr.write(f"farm {args.command}: error: bad setting (FARM_* variable): {problems}\n")
+        sys.stderr.write(f"farm {args.command}: error: bad setting (option or FARM_* variable): {problems}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")

@@ -327,13 +327,9 @@ class Lab:
     def delete_episode(self, actor: str, episode_id: int) -> Episode:
         """Move the episode's files to the trash and hide it; :meth:`restore_episode` undoes it. If the
         database does not take the change, the files go back where the row says they are."""
-        with self._trash_lock:
-            return self._delete_episode(actor, episode_id)
-
-    def _delete_episode(self, actor: str, episode_id: int) -> Episode:
         moved: tuple[str, Path] | None = None
         try:
-            with self.db.session() as s:
+            with self._trash_lock, self.db.session() as s:
                 ep = s.get(Episode, episode_id)
                 if ep is None:
                     raise NotFoundError(f"episode {episode_id} does not exist")
@@ -420,19 +416,7 @@ class Lab:
     ) -> Dataset:
         """Create the dataset row and queue its build job (``farm dataset build``) in a worker process."""
         check_variant(variant)
-        with self._trash_lock:
-            return self._build_dataset(actor, name, variant, episode_ids, session_id, only_successful)
-
-    def _build_dataset(
-        self,
-        actor: str,
-        name: str,
-        variant: str,
-        episode_ids: Sequence[int] | None,
-        session_id: int | None,
-        only_successful: bool,
-    ) -> Dataset:
-        with self.db.session() as s:
+        with self._trash_lock, self.db.session() as s:
             q = select(Episode).where(Episode.status == EpisodeStatus.saved, Episode.deleted_at.is_(None))
             if episode_ids and session_id is not None:
                 raise InvalidRequestError("give episode_ids or session_id, not both")

@@ -110,7 +110,10 @@ def register(sub: Any) -> None:
         help="loss weights of shear x, shear y and normal z (default: TrainConfig.channel_weights)",
     )
     tr.add_argument(
-        "--total-weight", type=float, default=None, help="weight of the totals' loss (default: TrainConfig's)"
+        "--total-weight",
+        type=non_negative_float,
+        default=None,
+        help="weight of the totals' loss (default: TrainConfig's)",
     )
     tr.add_argument(
         "--input-stage",
@@ -244,8 +247,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
     from farm_core.force.training import evaluate
 
-    if args.samples < 1:
-        raise ConfigurationError("--samples must be >= 1")
     weights = args.weights or SIM_WEIGHTS
     estimator = ForceEstimator.load(weights, args.norm)
     nominal = args.look == "nominal"
@@ -262,8 +263,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The :class:`~farm_core.force.training.TrainConfig` fields the options set beyond the sizes, after
     checking every option: bad input stops here, before anything is imported, drawn or written."""
-    if args.samples < args.batch_size or args.steps < 1:
-        raise ConfigurationError("--samples must be >= --batch-size and --steps >= 1")
+    if args.samples < args.batch_size:
+        raise ConfigurationError("--samples must be >= --batch-size")
     if args.position_code and args.input_stage != "highpass":
         raise ConfigurationError("--position-code applies to --input-stage highpass only")
     if args.init and not Path(args.init).is_file():
@@ -274,12 +275,10 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
             raise ConfigurationError("--channel-weights takes 3 non-negative numbers, not all 0")
         extra_cfg["channel_weights"] = tuple(args.channel_weights)
     if args.fresh_per_step is not None:
-        if not 0 <= args.fresh_per_step <= args.batch_size:
+        if args.fresh_per_step > args.batch_size:
             raise ConfigurationError("--fresh-per-step must be between 0 and --batch-size")
         extra_cfg["fresh_per_step"] = args.fresh_per_step
     if args.total_weight is not None:
-        if args.total_weight < 0:
-            raise ConfigurationError("--total-weight must be >= 0")
         extra_cfg["total_weight"] = args.total_weight
     return extra_cfg
 

@@ -295,8 +295,6 @@ def record_timed(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        raise ConfigurationError("--episodes must be >= 1")
     if args.task not in TASKS:
         raise ConfigurationError(f"unknown task '{args.task}' (expected one of {', '.join(TASKS)})")
     if not args.no_force:

@@ -28,12 +28,10 @@ def register(sub: Any) -> None:
 
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
-    from pydantic import ValidationError
 
     from app.config import Settings
     from app.main import build_lab, create_app
     from app.services.tokens import create_token
-    from farm_core.errors import ConfigurationError
     from farm_core.rig import load_rig_config
 
     overrides = {
@@ -43,11 +41,7 @@ def _serve(args: argparse.Namespace) -> int:
         "viser_port": args.viser_port,
         "data_dir": args.data_dir,
     }
-    try:
-        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
-    except ValidationError as err:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
-        raise ConfigurationError(f"bad setting (option or FARM_* variable): {problems}") from None
+    settings = Settings(**{k: v for k, v in overrides.items() if v is not None})  # app.cli.main reports a bad one
     load_rig_config(settings.rig)  # a rig file that is missing or does not parse stops here, before any write
     from farm_core.force.estimator import feats_device
 
