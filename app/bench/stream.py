@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import bisect
+import logging
 import os
 import shutil
 import tempfile
@@ -47,7 +48,10 @@ from websockets.asyncio.client import ClientConnection, connect
 from app.bench.stream_delivery import delivery_in_window, match_arrivals
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
+from farm_core.errors import DeviceError
 from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
+
+log = logging.getLogger(__name__)
 
 #: the targets of issue 9 (one client, each image stream)
 TARGET_FPS = 25.0
@@ -116,6 +120,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_const",
         const=False,
         help="the view does not send an image equal to the last one sent",
+    )
+    flush = parser.add_mutually_exclusive_group()
+    flush.add_argument(
+        "--flush-images",
+        dest="flush_images",
+        action="store_const",
+        const=True,
+        default=None,
+        help="the view sends each sample's images at once (the default of LiveViewConfig.flush_images)",
+    )
+    flush.add_argument(
+        "--window-images",
+        dest="flush_images",
+        action="store_const",
+        const=False,
+        help="the view leaves its images to viser's message windows (up to 1/60 s after the last went out)",
     )
 
 
@@ -271,6 +291,8 @@ class ExpertDemo:
         self._anchors_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        #: what stopped the demonstration before close() (a failed render, a task error); None while it runs
+        self.error: BaseException | None = None
         self.rig = sim_recording_rig(self.env, settings)
         self._published = self.env.world.log_publications()
 
@@ -301,7 +323,20 @@ class ExpertDemo:
             self._anchors.append(anchor)
         return anchor
 
+    def check(self) -> None:
+        """Raise :class:`DeviceError` when the demonstration stopped on an error: the streams it feeds
+        stopped with it, and a measurement of them would read as the view's fault."""
+        if self.error is not None:
+            raise DeviceError(f"the simulated demonstration stopped: {type(self.error).__name__}: {self.error}")
+
     def _run(self) -> None:
+        try:
+            self._demonstrate()
+        except Exception as err:
+            self.error = err
+            log.exception("the simulated demonstration stopped")
+
+    def _demonstrate(self) -> None:
         env, world = self.env, self.env.world
         max_lag_ns = round(self.max_lag_s * 1e9)
         sim0, wall0 = self._anchor(world.now_ns())
@@ -427,6 +462,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         c0, t0 = _cpu_s(proc), time.monotonic()
         time.sleep(args.baseline_seconds)
         base_cpu = (_cpu_s(proc) - c0) / (time.monotonic() - t0)
+        demo.check()
 
         before_view = {t.id for t in proc.threads()}  # the simulation's and the main thread
         view_cfg = LiveViewConfig(
@@ -435,6 +471,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             feats_threads=args.feats_threads,
             **({} if args.resend_unchanged is None else {"resend_unchanged": args.resend_unchanged}),
             **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
+            **({} if args.flush_images is None else {"flush_images": args.flush_images}),
             **({} if args.feats_workers is None else {"feats_workers": args.feats_workers}),
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
@@ -473,6 +510,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             load1 = os.getloadavg()[0]
             feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view, recording).items()}
             recorded = recording.finish() if recording is not None else None
+            demo.check()
             time.sleep(max(0.0, ARRIVAL_TAIL_S - (time.monotonic_ns() - end_ns) / 1e9))
             client.close()
             streams: dict[str, Any] = {}
@@ -534,6 +572,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "camera_resolution": [args.camera_width, args.camera_height],
         "force_source": force_source,
         "resend_unchanged": view_cfg.resend_unchanged,
+        "flush_images": view_cfg.flush_images,
         "thread_nice": view_cfg.thread_nice,
         "feats_workers": view_cfg.feats_workers,
         "feats_threads": view_cfg.feats_threads or default_threads(),

@@ -184,7 +184,8 @@ def delivery_in_window(
         from_lossy += max(0, run.arrived - outside_run)
         ambiguous_runs += int(inside_run > 0)
     delivered = min(win.frames, len(slots) + from_lossy)
-    wall_s = (wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns)) / 1e9
+    wall_ns = int(wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns))
+    wall_s = wall_ns / 1e9
 
     def captured_ns(s: SentImage) -> int:
         made = made_ns_of(s.capture_device_ns) if made_ns_of is not None else None
@@ -194,7 +195,9 @@ def delivery_in_window(
     # the same from the real-time schedule: adds how late a source that lagged captured the sample
     late = [(d.arrival_ns - wall_ns_of(d.sent.capture_device_ns)) / 1e6 for d in got]
     return {
-        "fps": delivered / wall_s if wall_s > 0 else 0.0,
+        # from whole nanoseconds: 249 samples over 9.96 s read exactly 25.0, where dividing by the span in
+        # seconds gives 24.999999999999996, below a 25 fps target
+        "fps": delivered * 1e9 / wall_ns if wall_ns > 0 else 0.0,
         "period_ms": period_ns / 1e6,
         "frames_in_window": win.frames,
         "delivered_in_window": delivered,

@@ -134,6 +134,10 @@ class LiveViewConfig:
     #: rig's simulation and a recorder come first; 0 by default: on the 2-core machine, 5 raised the
     #: simulated tactile rate by ~0.7 Hz but cost the force streams ~1 fps and ~15 ms p95 (bench stream)
     thread_nice: int = 0
+    #: send a sample's images to the browsers at once instead of in viser's next message window (which
+    #: waits up to 1/60 s after the last one went out): less latency from capture, and fewer images
+    #: replaced by the next one before they went out
+    flush_images: bool = True
     force_ranges: ForceDisplayRanges = field(default_factory=ForceDisplayRanges)
     #: FEATS weights for the force estimate (None: the shipped sim-trained ones, see default_feats_weights)
     feats_weights: Path | None = None
@@ -584,6 +588,11 @@ class LiveView:
             st.sends.append(SentImage(queued_ns, queued_ns - max(0, now_ns - capture_ns), capture_ns, key))
         return True
 
+    def _flush(self) -> None:
+        """Send what is queued now (see ``LiveViewConfig.flush_images``)."""
+        if self.config.flush_images:
+            self.server.flush()
+
     def _mark_unchanged(self, stream: str) -> None:
         with self._lock:
             self.stats[stream].unchanged.append(time.monotonic_ns())
@@ -603,7 +612,8 @@ class LiveView:
         w = self.config.wrist_display_width_px
         if img.shape[1] > w:
             img = cv2.resize(img, (w, round(img.shape[0] * w / img.shape[1])), interpolation=cv2.INTER_AREA)
-        self._push(self._wrist, "wrist", img, cam.t_ns, rig.clock)
+        if self._push(self._wrist, "wrist", img, cam.t_ns, rig.clock):
+            self._flush()
 
     # -- force ------------------------------------------------------------------------------------------
     def _ensure_loader(self) -> None:
@@ -709,8 +719,9 @@ class LiveView:
         ``live-feats-run`` thread (newest frame only: a slow estimator never holds up the tactile image)."""
         if rig is None:
             return
-        if frame.image is not None and self.server.get_clients():
-            self._push(self._tactile, "tactile", frame.image, frame.t_ns, rig.clock)
+        image = frame.image if self.server.get_clients() else None
+        if image is not None and self._push(self._tactile, "tactile", image, frame.t_ns, rig.clock):
+            self._flush()
         self._ensure_loader()
         with self._pipeline_lock:
             pipe = self._pipeline
@@ -786,6 +797,7 @@ class LiveView:
                     (self._fz, "normal_z", nz),
                 ):
                     self._push(handle, name, img, frame.t_ns, rig.clock)
+                self._flush()
             else:
                 for name in ("shear_x", "shear_y", "normal_z"):
                     self._mark_unchanged(name)

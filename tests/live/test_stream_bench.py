@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import argparse
 
+import pytest
+
 from app.bench import stream as stream_bench
 from app.live.view import IMAGE_STREAMS
+from farm_core.errors import DeviceError
 from farm_core.force.estimator import feats_device
 
 
@@ -22,9 +25,9 @@ def _args(**overrides: object) -> argparse.Namespace:
 
 
 def test_stream_bench_reports_every_stream_with_its_rates() -> None:
-    args = _args(no_feats=True, feats_threads=1, resend_unchanged=True, thread_nice=0)
+    args = _args(no_feats=True, feats_threads=1, resend_unchanged=True, thread_nice=0, flush_images=False)
     res = stream_bench.run(args)
-    assert res["resend_unchanged"] is True and res["thread_nice"] == 0
+    assert res["resend_unchanged"] is True and res["thread_nice"] == 0 and res["flush_images"] is False
     assert set(res["streams"]) == set(IMAGE_STREAMS)
     assert res["feats_threads"] == 1 and res["force_source"].startswith("simulator ground truth")
     for name in ("wrist", "tactile"):
@@ -62,3 +65,15 @@ def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
     assert feats["computed"] > 0 and feats["shared"] > 0
     # every estimate the two readers asked for was made once: the forward passes are at most one per frame
     assert feats["computed"] <= res["produced_fps"]["tactile"] * 1.05
+
+
+def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulation that dies (a render without an OpenGL context, a task error) stops every stream: the
+    bench says so instead of reporting zero rates as the view's."""
+
+    def fail(self: stream_bench.ExpertDemo) -> None:
+        raise RuntimeError("no OpenGL context")
+
+    monkeypatch.setattr(stream_bench.ExpertDemo, "_demonstrate", fail)
+    with pytest.raises(DeviceError, match="demonstration stopped: RuntimeError: no OpenGL context"):
+        stream_bench.run(_args(no_feats=True))

@@ -78,6 +78,10 @@ def test_a_lossless_real_time_stream_reads_its_rate_wherever_the_window_starts()
         assert res["fps"] == 25.0 and res["delivered_fraction"] == 1.0
         assert res["frames_in_window"] in (250, 251)
         assert res["p95_latency_ms"] == pytest.approx(30.0)
+    # 249 grid points over 9.96 s: the rate is exactly the source's, not a rounding below it
+    res = delivery_in_window(m, sends, PERIOD, (1500 * MS, 11_460 * MS), lambda t: t)
+    assert res["frames_in_window"] == 249 and res["window_s"] == pytest.approx(9.96)
+    assert res["fps"] == 25.0 and res["fps"] >= 25.0
 
 
 def test_lost_samples_and_a_source_behind_real_time_lower_the_rate() -> None:
