@@ -14,7 +14,6 @@ import copy
 import json
 import logging
 import math
-import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -40,6 +39,7 @@ from farm_core.policy.config import PolicyConfig, TrainConfig
 from farm_core.policy.data import WindowSource
 from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.ema import EMA
+from farm_core.previous_runs import PREVIOUS_RUNS_DIR, archive_outputs
 
 log = logging.getLogger(__name__)
 
@@ -96,28 +96,11 @@ def autocast_context(cfg: TrainConfig, device: torch.device) -> AbstractContextM
     return nullcontext()
 
 
-#: the folder of ``OUT`` that earlier runs go to when a run starts over there (``--no-resume``)
-PREVIOUS_RUNS_DIR = "previous-runs"
-
-
 def archive_previous_run(out_dir: Path) -> Path | None:
     """Move an earlier run's checkpoints, metrics and result summary in ``out_dir`` to
     ``out_dir/previous-runs/<UTC time>/`` so that a run starting over there overwrites nothing; returns
     that folder, or None when there was nothing to move."""
-    found = [p for p in (out_dir / "checkpoints", out_dir / METRICS_NAME, out_dir / RESULT_NAME) if p.exists()]
-    if not found:
-        return None
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    dest = out_dir / PREVIOUS_RUNS_DIR / stamp
-    n = 1
-    while dest.exists():  # two restarts within a second
-        n += 1
-        dest = out_dir / PREVIOUS_RUNS_DIR / f"{stamp}-{n}"
-    dest.mkdir(parents=True)
-    for p in found:
-        os.replace(p, dest / p.name)  # same file system: a rename, nothing copied or lost half-way
-    log.info("started over in %s: the earlier run's files are in %s", out_dir, dest)
-    return dest
+    return archive_outputs(out_dir, ("checkpoints", METRICS_NAME, RESULT_NAME))
 
 
 class Trainer:

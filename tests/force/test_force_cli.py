@@ -87,17 +87,22 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path: Path, capsys: pyte
     assert set(cfg["normalization"]) == {"grid_x", "grid_y", "grid_z"}
     assert set(cfg["input_transform"]) == {"cell_aligned_highpass"}  # the default stage, as shipped
     ForceEstimator.load(tmp_path / "sim_feats.safetensors", backend="eager")
-    # a continuation from those weights keeps the run that made them, so the chain can be reproduced
-    more = tmp_path / "continued"
+    first = {name: (tmp_path / name).read_bytes() for name in ("sim_feats.safetensors", "sim_feats.json")}
+    # a continuation from those weights, in their own folder, keeps the run that made them, so the chain can
+    # be reproduced, and moves them aside instead of writing over them
+    more = tmp_path
     args = ["force", "train", "--init", str(tmp_path / "sim_feats.safetensors"), "--out", str(more)]
     args += ["--samples", "4", "--steps", "1", "--batch-size", "2", "--eval-samples", "2", "--time-limit-s", "0"]
     args += ["--shear-samples", "10"]
     args += ["--channel-weights", "0.02", "0.02", "1", "--total-weight", "1", "--fresh-per-step", "2"]
     assert main([*args, "--json"]) == 0
+    moved = Path(_last_json(capsys.readouterr().out)["earlier_weights_moved_to"])
+    assert moved.parent == tmp_path / "previous-runs"
+    assert {name: (moved / name).read_bytes() for name in first} == first
     chained = json.loads((more / "sim_feats.json").read_text())["training"]
     assert chained["config"]["channel_weights"] == [0.02, 0.02, 1.0] and chained["config"]["total_weight"] == 1.0
     assert chained["config"]["fresh_per_step"] == 2
-    assert chained["init"] == str(tmp_path / "sim_feats.safetensors")
+    assert chained["init"] == str(moved / "sim_feats.safetensors")  # where the init weights are now
     assert chained["init_training"]["steps_done"] == 2 and "fz_mae_n" in chained["init_heldout"]
     assert json.loads((more / "sim_feats.json").read_text())["input_transform"] == cfg["input_transform"]
 

@@ -33,6 +33,7 @@ from app.cli.arguments import int_at_least, non_negative_float
 from app.cli.output import emit, progress
 from farm_core.atomic_files import write_json_atomic
 from farm_core.errors import ConfigurationError, DataError
+from farm_core.previous_runs import archive_outputs
 
 DEFAULT_SAMPLES = 12000
 DEFAULT_STEPS = 20000
@@ -53,6 +54,8 @@ DEFAULT_SHEAR_SAMPLES = 400
 #: fewer leave it to the presses' noise)
 MIN_SHEAR_SAMPLES = 10
 SHEAR_SEED = 999
+#: what a training run writes into --out (weights, then their config with the normalisation and stage)
+TRAINED_FILES = ("sim_feats.safetensors", "sim_feats.json")
 
 
 def register(sub: Any) -> None:
@@ -342,6 +345,13 @@ def _train(args: argparse.Namespace) -> int:
             prior = json.loads(init_cfg.read_text())
             history["init_training"] = prior.get("training")
             history["init_heldout"] = prior.get("heldout")
+    # weights already in --out (an earlier run, or the --init weights themselves) are moved aside, not
+    # written over
+    moved_to = archive_outputs(out, TRAINED_FILES)
+    if moved_to is not None:
+        progress(f"force train: the weights that were in {out} are now in {moved_to}")
+        if args.init and Path(args.init).resolve().parent == out.resolve() and Path(args.init).name in TRAINED_FILES:
+            history["init"] = str(moved_to / Path(args.init).name)
     estimator = ForceEstimator(model, norm, input_transform=swap)
     progress(f"force train: evaluating on {args.eval_samples} held-out samples")
     ev_imgs, ev_grids = _draw_fn(EVAL_SEED)(args.eval_samples)
@@ -349,7 +359,7 @@ def _train(args: argparse.Namespace) -> int:
     path = save_checkpoint(
         model,
         norm,
-        out / "sim_feats.safetensors",
+        out / TRAINED_FILES[0],
         extra={"training": history, "data": {"generator": "sim.tactile.dataset", "seed": args.seed}},
         input_transform=swap,
     )
@@ -381,6 +391,7 @@ def _train(args: argparse.Namespace) -> int:
             "heldout": data["heldout"],
             "heldout_nominal": data["heldout_nominal"],
             "marker_shear": shear_note,
+            "earlier_weights_moved_to": str(moved_to) if moved_to is not None else None,
         },
         args.json,
     )
