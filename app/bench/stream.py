@@ -12,9 +12,10 @@ within the window, whichever samples they showed (a 25 Hz stream reads 25 +- a f
 window starts). The view sends every sample's image by default (``LiveViewConfig.resend_unchanged``), so
 that a constant force image is still delivered at the sensor's rate; with ``--skip-unchanged`` it sends
 only images that changed (``unchanged_fps``: samples whose image equalled the one shown; ``current_fps``:
-received + unchanged). Capture is when the simulation made the sample (``SimWorld.log_publications``).
-The targets are checked on ``fps`` and on latency from capture to arrival
-(``targets``), and also on ``current_fps`` (``targets_on_current_images``).
+on the grid like ``fps``, the samples whose image reached the client or equalled the one it showed).
+Capture is when the simulation made the sample (``SimWorld.log_publications``). The targets are checked on
+``fps`` and on latency from capture to arrival (``targets``), and also on ``current_fps``
+(``targets_on_current_images``).
 ``thread_cpu_cores`` breaks the process's CPU down by thread name.
 CPU cost is the process's CPU while streaming minus a baseline of the same demonstration without the view;
 because other programs share the machine, the report also gives the machine's load, the share of a core a
@@ -526,9 +527,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 # (so the last one was certainly captured while the bench measured)
                 window = (dev_start_ns, dev_end_ns - period_ns)
                 made = demo.published_ns_of(device.name)
-                stream = delivery_in_window(matching, sends, period_ns, window, demo.wall_ns_of, made)
+                stream = delivery_in_window(
+                    matching, sends, period_ns, window, demo.wall_ns_of, made, [dev for _t, dev in unchanged]
+                )
                 got = [t for t, _key in arrivals[name] if start_ns <= t <= end_ns]
-                same = [t for t in unchanged if start_ns <= t <= end_ns]
+                same = [t for t, _dev in unchanged if start_ns <= t <= end_ns]
                 stream.update(
                     # image updates that arrived in the measurement's wall-clock window, whichever sample
                     # they showed (a 25 Hz source reads 25 +- a frame over the window here)
@@ -540,8 +543,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     # samples whose image equalled the one the client already showed (not sent unless
                     # resend_unchanged)
                     unchanged_fps=len(same) / elapsed,
-                    # the rate at which the client's image was brought up to date: received + unchanged
-                    current_fps=(len(got) + len(same)) / elapsed,
                 )
                 streams[name] = stream
             force_source = view.force_source.detail

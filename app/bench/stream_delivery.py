@@ -148,6 +148,7 @@ def delivery_in_window(
     device_window_ns: tuple[int, int],
     wall_ns_of: Callable[[int], int],
     made_ns_of: Callable[[int], int | None] | None = None,
+    unchanged_device_ns: Sequence[int] = (),
 ) -> dict[str, Any]:
     """The samples of one stream captured in ``device_window_ns`` (device clock) and which reached the client.
 
@@ -165,6 +166,9 @@ def delivery_in_window(
     time it sent the sample less the sample's age on the device clock then, which a simulation that runs
     ahead in steps makes up to a step too early. ``p95_latency_from_schedule_ms`` runs from the real-time
     schedule instead, so it also holds how late a source that lagged captured.
+    ``current_fps`` counts the same way the grid points whose image the client had: delivered, or a sample
+    whose image equalled the one shown and so was not sent (``unchanged_device_ns``, capture times on the
+    device clock).
     """
     lo_dev, hi_dev = device_window_ns
     inside = [s for s in sends if lo_dev <= s.capture_device_ns <= hi_dev]
@@ -184,6 +188,8 @@ def delivery_in_window(
         from_lossy += max(0, run.arrived - outside_run)
         ambiguous_runs += int(inside_run > 0)
     delivered = min(win.frames, len(slots) + from_lossy)
+    same = {(t - win.lo_ns) // period_ns for t in unchanged_device_ns if win.lo_ns <= t < win.hi_ns}
+    current = min(win.frames, len(slots | same) + from_lossy)
     wall_ns = int(wall_ns_of(win.hi_ns) - wall_ns_of(win.lo_ns))
     wall_s = wall_ns / 1e9
 
@@ -202,6 +208,8 @@ def delivery_in_window(
         "frames_in_window": win.frames,
         "delivered_in_window": delivered,
         "delivered_fraction": delivered / win.frames if win.frames else None,
+        "current_in_window": current,
+        "current_fps": current * 1e9 / wall_ns if wall_ns > 0 else 0.0,
         # runs of equal images in the window of which some were lost (which ones is unknown)
         "ambiguous_runs": ambiguous_runs,
         "window_s": wall_s,

@@ -178,13 +178,13 @@ class SentImage(NamedTuple):
 
 @dataclass
 class StreamStats:
-    """Per image stream: updates sent, and the recent ones (:class:`SentImage`); ``unchanged``: when a new
-    sample's image equalled the one last sent (host monotonic ns), so the browser already showed it and
-    nothing was sent."""
+    """Per image stream: updates sent, and the recent ones (:class:`SentImage`); ``unchanged``: the new
+    samples whose image equalled the one last sent, so the browser already showed it and nothing was sent,
+    as (when that was found, host monotonic ns; the sample's capture on the device clock, ns)."""
 
     sent: int = 0
     sends: deque[SentImage] = field(default_factory=lambda: deque(maxlen=4096))
-    unchanged: deque[int] = field(default_factory=lambda: deque(maxlen=4096))
+    unchanged: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=4096))
 
 
 @dataclass(frozen=True)
@@ -573,7 +573,7 @@ class LiveView:
         last = self._last_pushed.get(stream)
         if last is not None and last.shape == img.shape and np.array_equal(last, img):
             if not self.config.resend_unchanged:
-                self._mark_unchanged(stream)
+                self._mark_unchanged(stream, capture_ns)
                 return False
             # viser drops the assignment of an equal image (its encoding is the same bytes): queue the
             # encoded image again
@@ -593,9 +593,9 @@ class LiveView:
         if self.config.flush_images:
             self.server.flush()
 
-    def _mark_unchanged(self, stream: str) -> None:
+    def _mark_unchanged(self, stream: str, capture_ns: int) -> None:
         with self._lock:
-            self.stats[stream].unchanged.append(time.monotonic_ns())
+            self.stats[stream].unchanged.append((time.monotonic_ns(), capture_ns))
 
     def _update_wrist(self, wait_s: float) -> None:
         """Send the next wrist-camera frame, waiting up to ``wait_s`` for it (the display width at most)."""
@@ -800,7 +800,7 @@ class LiveView:
                 self._flush()
             else:
                 for name in ("shear_x", "shear_y", "normal_z"):
-                    self._mark_unchanged(name)
+                    self._mark_unchanged(name, frame.t_ns)
         with self._lock:
             controller = self._controller if self._controller_rig is rig else None
         target_force = 0.0

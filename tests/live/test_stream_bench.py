@@ -34,9 +34,9 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
         s = res["streams"][name]
         assert s["received"] > 0 and s["p95_latency_ms"] is not None and s["p95_latency_ms"] > 0
     for name, s in res["streams"].items():
-        # what the client was kept current with is what it received plus what it already showed; every
-        # sample is sent, so nothing counts as unchanged
-        assert abs(s["current_fps"] - (s["received_fps"] + s["unchanged_fps"])) < 1e-9 and s["unchanged_fps"] == 0
+        # every sample is sent, so nothing counts as unchanged, and the client was current with what it received
+        assert s["unchanged_fps"] == 0 and s["current_in_window"] == s["delivered_in_window"]
+        assert s["current_fps"] == s["fps"]
         # every received image is traced to the sample it shows, and the rate is read on the source's grid
         assert s["unmatched"] == 0, name
         assert 0 < s["delivered_in_window"] <= s["frames_in_window"]

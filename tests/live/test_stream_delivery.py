@@ -122,6 +122,19 @@ def test_losses_among_equal_images_count_against_the_window() -> None:
     assert res["delivered_in_window"] == 33 + 28
 
 
+def test_samples_equal_to_the_shown_image_keep_the_client_current_without_being_sent() -> None:
+    # only changes are sent: of 50 samples of a 25 Hz source, every fifth carried a new image, and one of
+    # those was lost; the other 40 equalled the image shown (recorded by capture time, nothing sent)
+    captures = [1000.0 + 40.0 * k for k in range(50)]
+    sends = [_send(c, k) for k, c in enumerate(captures) if k % 5 == 0]
+    m = match_arrivals(sends, [(s.sent_ns + 20 * MS, s.key) for s in sends if s.key != 25])
+    unchanged = [round(c * MS) for k, c in enumerate(captures) if k % 5 != 0]
+    res = delivery_in_window(m, sends, PERIOD, (1000 * MS, 2960 * MS), lambda t: t, None, unchanged)
+    assert res["frames_in_window"] == 50 and res["delivered_in_window"] == 9
+    assert res["current_in_window"] == 49 and res["current_fps"] == pytest.approx(24.5)
+    assert res["fps"] == pytest.approx(4.5)
+
+
 def test_latency_runs_from_when_the_source_made_the_sample_where_known() -> None:
     sends, m = _stream(60)
     window = (1000 * MS, 3000 * MS)
