@@ -571,16 +571,19 @@ class LiveView:
         # setter returns
         now_ns, queued_ns = clock.now_ns(), time.monotonic_ns()
         last = self._last_pushed.get(stream)
-        if last is not None and last.shape == img.shape and np.array_equal(last, img):
+        unchanged = last is not None and last.shape == img.shape and np.array_equal(last, img)
+        if not unchanged:
+            shown = handle._data
+            handle.image = img
+            self._last_pushed[stream] = img
+            # viser queues nothing when the encoding equals the one shown (a JPEG can absorb a change of a
+            # few grey levels): the browser shows this sample already
+            unchanged = handle._data == shown
+        if unchanged:
             if not self.config.resend_unchanged:
                 self._mark_unchanged(stream, capture_ns)
                 return False
-            # viser drops the assignment of an equal image (its encoding is the same bytes): queue the
-            # encoded image again
-            handle._queue_update("_data", handle._data)
-        else:
-            handle.image = img
-        self._last_pushed[stream] = img
+            handle._queue_update("_data", handle._data)  # the same bytes again, as a video stream repeats a frame
         st = self.stats[stream]
         key = hash(handle._data)
         with self._lock:

@@ -285,3 +285,40 @@ def test_force_estimates_are_shown_in_capture_order_per_rig(monkeypatch: pytest.
         assert view.feats_skipped == 1
     finally:
         view.close()
+
+
+@pytest.mark.parametrize("resend_unchanged", [True, False])
+def test_a_new_image_whose_encoding_equals_the_shown_one_counts_as_unchanged(resend_unchanged: bool) -> None:
+    """A frame that differs from the last by a grey level the JPEG absorbs encodes to the same bytes, which
+    viser would not send: the view sends it again when every sample is sent, and counts it as unchanged
+    (the browser shows it already) when only changes are."""
+    from farm_core.clock import MonotonicClock
+
+    view = LiveView(RigOnlyRuntime(None), LiveViewConfig(port=0, use_feats=False, resend_unchanged=resend_unchanged))
+    arrivals, on_message = image_arrivals(view)
+    client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
+    try:
+        _wait(lambda: view.n_clients() == 1, 10, "the client to connect")
+        grey = np.full((48, 64, 3), 128, np.uint8)
+        nudged = grey.copy()
+        nudged[20, 30, 1] += 1
+        clock = MonotonicClock()
+        assert view._push(view._wrist, "wrist", grey, clock.now_ns(), clock)
+        first = view._wrist._data
+
+        # before the next sample, as a camera's period leaves (viser replaces an update not yet sent)
+        def arrived() -> int:  # updates carrying those bytes (the panel's own first image differs)
+            return sum(1 for _t, k in arrivals["wrist"] if k == hash(first))
+
+        _wait(lambda: arrived() == 1, 10, "the first image")
+        assert view._push(view._wrist, "wrist", nudged, clock.now_ns(), clock) is resend_unchanged
+        assert view._wrist._data == first  # the precondition: the two frames' JPEGs are the same bytes
+        sends = view.stats["wrist"].sends
+        if resend_unchanged:
+            assert [s.key for s in sends] == [hash(first)] * 2
+            _wait(lambda: arrived() == 2, 10, "both images")
+        else:
+            assert [s.key for s in sends] == [hash(first)] and len(view.stats["wrist"].unchanged) == 1
+    finally:
+        client.close()
+        view.close()
