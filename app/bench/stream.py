@@ -47,6 +47,7 @@ import zstandard
 from websockets.asyncio.client import ClientConnection, connect
 
 from app.bench.stream_delivery import delivery_in_window, match_arrivals
+from app.cli.arguments import non_negative_float
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
 from farm_core.errors import DeviceError
@@ -92,6 +93,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="tactile frames the view estimates at once (default: LiveViewConfig.feats_workers)",
+    )
+    parser.add_argument(
+        "--feats-max-wait",
+        type=non_negative_float,
+        default=None,
+        metavar="S",
+        help="how long a tactile frame may wait for the view's estimator before a newer one takes its place"
+        " (default: LiveViewConfig.feats_max_wait_s; 0: the newest frame only)",
     )
     parser.add_argument(
         "--thread-nice",
@@ -474,6 +483,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
             **({} if args.flush_images is None else {"flush_images": args.flush_images}),
             **({} if args.feats_workers is None else {"feats_workers": args.feats_workers}),
+            **({} if args.feats_max_wait is None else {"feats_max_wait_s": args.feats_max_wait}),
         )
         view = LiveView(RigOnlyRuntime(rig), view_cfg)
         recording: _BenchRecording | None = None
@@ -487,6 +497,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
             recording = _BenchRecording(rig, args.task) if args.record else None
             feats = _feats_counts(view, recording)
+            skipped0 = view.feats_skipped
             during = " while recording" if recording is not None else ""
             progress(f"streaming to one websocket client for {args.seconds:.0f} s{during}")
             load0 = os.getloadavg()[0]
@@ -510,6 +521,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             }
             load1 = os.getloadavg()[0]
             feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view, recording).items()}
+            feats_skipped = view.feats_skipped - skipped0
             recorded = recording.finish() if recording is not None else None
             demo.check()
             time.sleep(max(0.0, ARRIVAL_TAIL_S - (time.monotonic_ns() - end_ns) / 1e9))
@@ -576,6 +588,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "flush_images": view_cfg.flush_images,
         "thread_nice": view_cfg.thread_nice,
         "feats_workers": view_cfg.feats_workers,
+        "feats_max_wait_s": view_cfg.feats_max_wait_s,
         "feats_threads": view_cfg.feats_threads or default_threads(),
         "feats_device": feats_on,
         "streams": streams,
@@ -597,6 +610,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # forward passes of the FEATS estimator per second, and frames whose estimate was shared (the live
         # view and the recorder read the same frames)
         "feats_frames_per_s": feats_frames,
+        # tactile frames the view's estimator had no time for during the window (each costs a force image)
+        "feats_skipped": feats_skipped,
         "recording": recorded,
         "sim_behind_realtime_s": demo.behind_s,
         "episodes": demo.episodes,

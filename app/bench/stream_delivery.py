@@ -11,6 +11,7 @@ window happens to start.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -46,9 +47,9 @@ class Run:
 
 @dataclass(frozen=True)
 class Matching:
-    """What :func:`match_arrivals` found: the deliveries (oldest first), the runs of equal images, and when
-    the arrivals no recorded send explains arrived (the image a panel starts with; a send that left the
-    view's bounded record)."""
+    """What :func:`match_arrivals` found: the deliveries (oldest first), the runs of equal images (of the
+    sends up to the last arrival), and when the arrivals no recorded send explains arrived (the image a
+    panel starts with; a send that left the view's bounded record)."""
 
     deliveries: list[Delivery]
     runs: list[Run]
@@ -77,8 +78,13 @@ def match_arrivals(sends: Sequence[SentImage], arrivals: Sequence[tuple[int, int
     a run of equal images (the latest one with its key that keeps the order and was queued before it
     arrived). Within a run whose every send arrived, the k-th arrival is the k-th send; within a run that
     lost some, which ones arrived is unknown, and the arrivals go to the oldest sends that keep the order,
-    so their latency is never understated.
+    so their latency is never understated. Sends queued after the last arrival are left out (the runs cover
+    ``sends[:n]``): none of them can have carried an arrival, and whether they arrive later is not known when
+    the client stops listening, so a run of equal images that went on after that does not look lossy.
     """
+    if arrivals:
+        last_ns = max(t for t, _key in arrivals)
+        sends = sends[: bisect.bisect_right([s.sent_ns for s in sends], last_ns)]
     runs = _runs(sends)
     run_of = np.empty(len(sends), dtype=np.int64)
     for r, (start, stop) in enumerate(runs):

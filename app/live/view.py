@@ -12,9 +12,11 @@ It runs its own viser server (its own port, loopback by default) and threads of 
   steps the dual-mode gripper controller with the estimate;
 * ``live-feats`` loads the FEATS pipeline once in the background (importing torch and tracing the network
   take seconds) and re-checks for the weights file every ``weights_poll_s`` while it is missing;
-  ``feats_workers`` ``live-feats-run`` threads then estimate the force of the newest tactile frame whenever
-  one is free, and show the estimates in capture order (a slow estimator skips frames, counted in
-  ``feats_skipped``, and never holds up the tactile image).
+  ``feats_workers`` ``live-feats-run`` threads then estimate the force of the tactile frames in capture
+  order, each frame waiting at most ``feats_max_wait_s`` for a free worker (while they keep up on average;
+  else only the newest frame waits) before a newer one takes its place
+  (:class:`app.live.frame_backlog.FrameBacklog`), and show the estimates in capture order (a slow
+  estimator skips frames, counted in ``feats_skipped``, and never holds up the tactile image).
 
 With ``thread_nice`` > 0 these threads run that many nice steps below the thread that made the view, so that
 on busy cores the simulation (and a recorder) come first. The image threads wait on the camera and the tactile
@@ -48,6 +50,7 @@ import numpy.typing as npt
 import viser
 
 from app.live.colormap import ForceDisplayRanges, colorize_grid
+from app.live.frame_backlog import FrameBacklog
 from app.live.scene import MujocoScene, SceneConfig
 from farm_core.clock import Clock
 from farm_core.control.dual_mode import DualModeController
@@ -149,6 +152,11 @@ class LiveViewConfig:
     #: runs as many at once as it was built for, see default_parallel_frames); 1 by default: on the 2-core
     #: machine two workers took the simulation's core without delivering more force images (bench stream)
     feats_workers: int = 1
+    #: how long a tactile frame may wait for a free FEATS worker before a newer frame takes its place, while
+    #: the workers keep up on average (else only the newest frame waits): a little over one 25 Hz period, so
+    #: that one estimate that took up to two periods on a busy core is caught up by the next ones instead
+    #: of costing a frame
+    feats_max_wait_s: float = 0.05
     weights_poll_s: float = 10.0
     #: hand control: nudge step of the buttons, slider ranges
     nudge_step_m: float = 0.005
@@ -249,16 +257,17 @@ class LiveView:
         self._pipeline_lock = threading.Lock()
         self._sensor_build_lock = threading.Lock()
         self._loader: threading.Thread | None = None
-        self._feats_cond = threading.Condition()
-        self._feats_slot: tuple[Rig, TactileFrame] | None = None
+        self._feats_backlog: FrameBacklog[tuple[Rig, TactileFrame]] = FrameBacklog(
+            round(self.config.feats_max_wait_s * 1e9), max(1, self.config.feats_workers)
+        )
+        self._feats_threads_lock = threading.Lock()
+        self._skipped_lock = threading.Lock()
+        self._skipped_late = 0
         self._feats_threads: list[threading.Thread] = []
         #: estimates sent and the controller stepped in capture order, the newest frame's last
         self._apply_lock = threading.Lock()
         #: the rig and capture time of the frame shown last (a rig of another activity has its own clock)
         self._applied: tuple[Rig, int] | None = None
-        #: tactile frames FEATS had no time for (a newer frame replaced them before a worker was free, or a
-        #: worker finished a frame after a newer one had been shown)
-        self.feats_skipped = 0
         weights = self.config.feats_weights or default_feats_weights()
         self._weights = weights
         if force_pipeline is not None:
@@ -551,6 +560,13 @@ class LiveView:
                 log.exception("live view force update failed")
                 self._stop.wait(1.0)
 
+    @property
+    def feats_skipped(self) -> int:
+        """Tactile frames FEATS had no time for: a newer frame took the place of one that had waited
+        ``feats_max_wait_s``, or a worker finished a frame after a newer one had been shown."""
+        with self._skipped_lock:
+            return self._feats_backlog.dropped + self._skipped_late
+
     # -- reading samples ------------------------------------------------------------------------------
     def display_rig(self) -> Rig | None:
         """The rig shown: the current activity's own rig where the runtime names one, else the runtime's."""
@@ -729,18 +745,19 @@ class LiveView:
         with self._pipeline_lock:
             pipe = self._pipeline
         if pipe is not None and frame.image is not None:
-            with self._feats_cond:
-                if self._feats_slot is not None:
-                    self.feats_skipped += 1
-                self._feats_slot = (rig, frame)
-                self._feats_cond.notify()
-                while len(self._feats_threads) < max(1, self.config.feats_workers):
-                    th = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
-                    self._feats_threads.append(th)
-                    th.start()
+            self._queue_estimate(rig, frame)
             return
         grid, fz, source = self.force_of(frame, rig)
         self._apply_in_order(rig, frame, grid, fz, source)
+
+    def _queue_estimate(self, rig: Rig, frame: TactileFrame) -> None:
+        """Hand ``frame`` of ``rig`` to the ``live-feats-run`` workers (started on first use)."""
+        self._feats_backlog.put((rig, frame), time.monotonic_ns())
+        with self._feats_threads_lock:
+            while len(self._feats_threads) < max(1, self.config.feats_workers):
+                th = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
+                self._feats_threads.append(th)
+                th.start()
 
     def _apply_in_order(
         self,
@@ -753,8 +770,8 @@ class LiveView:
         """:meth:`_apply_force`, unless a newer frame was shown meanwhile (then the frame counts as skipped)."""
         with self._apply_lock:
             if self._applied is not None and self._applied[0] is rig and frame.t_ns <= self._applied[1]:
-                with self._feats_cond:
-                    self.feats_skipped += 1
+                with self._skipped_lock:
+                    self._skipped_late += 1
                 return
             self._applied = (rig, frame.t_ns)
             self._apply_force(rig, frame, grid, fz, source)
@@ -762,14 +779,16 @@ class LiveView:
     def _feats_loop(self) -> None:
         self._deprioritise()
         while not self._stop.is_set():
-            with self._feats_cond:
-                self._feats_cond.wait_for(lambda: self._feats_slot is not None or self._stop.is_set(), timeout=0.5)
-                job, self._feats_slot = self._feats_slot, None
-            if job is None:
+            if not self._feats_backlog.wait(0.5, self._stop) or self._stop.is_set():
+                continue
+            job = self._feats_backlog.take(time.monotonic_ns())
+            if job is None:  # another worker took it
                 continue
             rig, frame = job
             try:
+                t0 = time.monotonic_ns()
                 grid, fz, source = self.force_of(frame, rig)
+                self._feats_backlog.done(time.monotonic_ns() - t0)
                 self._apply_in_order(rig, frame, grid, fz, source)
             except Exception:
                 log.exception("live view FEATS update failed")
@@ -887,8 +906,7 @@ class LiveView:
         if self._unsubscribe is not None:
             with contextlib.suppress(Exception):
                 self._unsubscribe()
-        with self._feats_cond:
-            self._feats_cond.notify_all()
+        self._feats_backlog.wake_all()
         for th in [*self._threads, *self._feats_threads]:
             th.join(timeout=2.0)
         self.server.stop()

@@ -42,6 +42,22 @@ def test_equal_images_of_which_some_were_lost_go_to_the_oldest_sends() -> None:
     assert not any(d.exact for d in m.deliveries) and m.runs == [Run(0, 3, 2)]
 
 
+def test_equal_images_sent_after_the_last_arrival_do_not_make_their_run_lossy() -> None:
+    """An unchanged image (a shear channel the estimate keeps at zero) sent on after the client stopped
+    listening: the sends after its last arrival are not known lost, so the window's samples of the run
+    count as delivered, as those of the changing channels do."""
+    sends = [_send(40.0 * k, 7) for k in range(30)]
+    arrivals = [(s.sent_ns + 5 * MS, 7) for s in sends[:25]]  # the client closed at 965 ms
+    m = match_arrivals(sends, arrivals)
+    assert m.runs == [Run(0, 25, 25)] and all(d.exact for d in m.deliveries)
+    res = delivery_in_window(m, sends, PERIOD, (0, 960 * MS), lambda t: t)
+    assert res["ambiguous_runs"] == 0 and res["delivered_in_window"] == res["frames_in_window"] == 25
+    # one of them lost inside the window is still a loss
+    m = match_arrivals(sends, arrivals[:10] + arrivals[11:])
+    res = delivery_in_window(m, sends, PERIOD, (0, 960 * MS), lambda t: t)
+    assert res["ambiguous_runs"] == 1 and res["delivered_in_window"] == 24
+
+
 def test_an_arrival_no_send_explains_is_counted_and_takes_nothing() -> None:
     sends = [_send(0, 1), _send(40, 2)]
     # key 9 was never recorded; key 2 "arriving" before it was sent cannot be that send
