@@ -458,6 +458,21 @@ def _cpu_by_thread_name(before: dict[int, float], after: dict[int, float], elaps
     return {k: round(v, 3) for k, v in sorted(out.items(), key=lambda kv: -kv[1]) if v >= 0.0005}
 
 
+def _host_cpu_shares(before: Any, after: Any) -> dict[str, float | None]:
+    """Shares of the machine's CPU time between two ``psutil.cpu_times()`` readings that were idle (with
+    I/O wait) and stolen (None where the platform does not report it)."""
+    # Linux counts guest time inside user time as well
+    fields_all = [f for f in after._fields if f not in ("guest", "guest_nice")]
+    total = sum(getattr(after, f) - getattr(before, f) for f in fields_all)
+
+    def share(*fields: str) -> float | None:
+        if total <= 0 or not all(hasattr(after, f) for f in fields):
+            return None
+        return sum(getattr(after, f) - getattr(before, f) for f in fields) / total
+
+    return {"idle": share("idle", "iowait") if hasattr(after, "iowait") else share("idle"), "steal": share("steal")}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.feats_device is not None:
         feats_device(args.feats_device)  # a bad name fails here, before the simulation starts
@@ -501,6 +516,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             during = " while recording" if recording is not None else ""
             progress(f"streaming to one websocket client for {args.seconds:.0f} s{during}")
             load0 = os.getloadavg()[0]
+            host0 = psutil.cpu_times()
             c0, t0 = _cpu_s(proc), time.monotonic()
             threads0 = _thread_cpu_s(proc, not_view)
             all0 = _thread_cpu_s(proc, set())
@@ -520,6 +536,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 if d
             }
             load1 = os.getloadavg()[0]
+            host = _host_cpu_shares(host0, psutil.cpu_times())
             feats_frames = {k: (v - feats[k]) / elapsed for k, v in _feats_counts(view, recording).items()}
             feats_skipped = view.feats_skipped - skipped0
             recorded = recording.finish() if recording is not None else None
@@ -603,6 +620,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # frames per second one free core could stream at that cost (the load-independent figure)
         "frames_per_core_s": frames_per_s / view_threads_cpu if view_threads_cpu > 0 else None,
         "load_average_1min": load,
+        # the whole machine's CPU time over the window: idle, and stolen by the hypervisor for other guests
+        # (a shared host at a busy hour: the cores this process could not have had)
+        "host_cpu_idle_fraction": host["idle"],
+        "host_cpu_steal_fraction": host["steal"],
         # the share of a core a runnable thread gets on a machine this loaded (1.0 on an idle machine)
         "cpu_share_per_thread": n_cpu / max(load, float(n_cpu)),
         "task": args.task,

@@ -47,6 +47,9 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
     # the simulation runs on the demonstration's thread, the view on its own named threads
     assert res["thread_cpu_cores"]["expert-demo"] > 0 and res["thread_cpu_cores"]["live-images"] > 0
     assert res["recording"] is None and res["feats_frames_per_s"] == {"computed": 0.0, "shared": 0.0}
+    assert res["feats_skipped"] == 0  # no estimator: nothing to skip
+    # the machine's own CPU shares over the window (Linux reports the hypervisor's steal)
+    assert 0.0 <= res["host_cpu_idle_fraction"] < 1.0 and 0.0 <= res["host_cpu_steal_fraction"] < 1.0
 
 
 def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
