@@ -460,17 +460,18 @@ def _cpu_by_thread_name(before: dict[int, float], after: dict[int, float], elaps
 
 def _host_cpu_shares(before: Any, after: Any) -> dict[str, float | None]:
     """Shares of the machine's CPU time between two ``psutil.cpu_times()`` readings that were idle (with
-    I/O wait) and stolen (None where the platform does not report it)."""
+    I/O wait where reported) and stolen (None where the platform does not report it)."""
     # Linux counts guest time inside user time as well
-    fields_all = [f for f in after._fields if f not in ("guest", "guest_nice")]
-    total = sum(getattr(after, f) - getattr(before, f) for f in fields_all)
+    counted = [f for f in after._fields if f not in ("guest", "guest_nice")]
+    total = sum(getattr(after, f) - getattr(before, f) for f in counted)
 
     def share(*fields: str) -> float | None:
-        if total <= 0 or not all(hasattr(after, f) for f in fields):
+        present = [f for f in fields if f in counted]
+        if total <= 0 or not present:
             return None
-        return sum(getattr(after, f) - getattr(before, f) for f in fields) / total
+        return sum(getattr(after, f) - getattr(before, f) for f in present) / total
 
-    return {"idle": share("idle", "iowait") if hasattr(after, "iowait") else share("idle"), "steal": share("steal")}
+    return {"idle": share("idle", "iowait"), "steal": share("steal")}
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

@@ -261,7 +261,7 @@ class LiveView:
             round(self.config.feats_max_wait_s * 1e9), max(1, self.config.feats_workers)
         )
         self._feats_threads_lock = threading.Lock()
-        self._skipped_lock = threading.Lock()
+        #: estimates finished after a newer frame had been shown (counted under ``_apply_lock``)
         self._skipped_late = 0
         self._feats_threads: list[threading.Thread] = []
         #: estimates sent and the controller stepped in capture order, the newest frame's last
@@ -564,8 +564,7 @@ class LiveView:
     def feats_skipped(self) -> int:
         """Tactile frames FEATS had no time for: a newer frame took the place of one that had waited
         ``feats_max_wait_s``, or a worker finished a frame after a newer one had been shown."""
-        with self._skipped_lock:
-            return self._feats_backlog.dropped + self._skipped_late
+        return self._feats_backlog.dropped + self._skipped_late
 
     # -- reading samples ------------------------------------------------------------------------------
     def display_rig(self) -> Rig | None:
@@ -754,7 +753,7 @@ class LiveView:
         """Hand ``frame`` of ``rig`` to the ``live-feats-run`` workers (started on first use)."""
         self._feats_backlog.put((rig, frame), time.monotonic_ns())
         with self._feats_threads_lock:
-            while len(self._feats_threads) < max(1, self.config.feats_workers):
+            while len(self._feats_threads) < self._feats_backlog.workers:
                 th = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
                 self._feats_threads.append(th)
                 th.start()
@@ -770,8 +769,7 @@ class LiveView:
         """:meth:`_apply_force`, unless a newer frame was shown meanwhile (then the frame counts as skipped)."""
         with self._apply_lock:
             if self._applied is not None and self._applied[0] is rig and frame.t_ns <= self._applied[1]:
-                with self._skipped_lock:
-                    self._skipped_late += 1
+                self._skipped_late += 1
                 return
             self._applied = (rig, frame.t_ns)
             self._apply_force(rig, frame, grid, fz, source)
