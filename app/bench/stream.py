@@ -50,7 +50,7 @@ from app.bench.stream_delivery import delivery_in_window, match_arrivals
 from app.cli.arguments import non_negative_float
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
-from farm_core.errors import DeviceError
+from farm_core.errors import CommunicationError, DeviceError
 from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
 
 log = logging.getLogger(__name__)
@@ -447,6 +447,11 @@ def _thread_cpu_s(proc: psutil.Process, exclude: set[int]) -> dict[int, float]:
     return {t.id: float(t.user_time + t.system_time) for t in proc.threads() if t.id not in exclude}
 
 
+def _recorder_thread_ids() -> set[int]:
+    """OS thread ids of the recorder's threads running now (named ``rec-*``, see farm_core.recording)."""
+    return {t.native_id for t in threading.enumerate() if t.name.startswith("rec-") and t.native_id is not None}
+
+
 def _cpu_by_thread_name(before: dict[int, float], after: dict[int, float], elapsed_s: float) -> dict[str, float]:
     """Cores used per Python thread name between two :func:`_thread_cpu_s` readings; threads Python did not
     start (OpenVINO's and OpenCV's workers, Mesa's rasteriser) are summed under ``native``."""
@@ -512,6 +517,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             while "while FEATS loads" in view.force_source.detail and time.monotonic() < deadline:
                 time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
             recording = _BenchRecording(rig, args.task) if args.record else None
+            # the recorder's threads are the recording's cost, not the view's: counted on their own
+            recorder_ids = _recorder_thread_ids() if recording is not None else set()
+            not_view |= recorder_ids
             feats = _feats_counts(view, recording)
             skipped0 = view.feats_skipped
             during = " while recording" if recording is not None else ""
@@ -521,13 +529,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             c0, t0 = _cpu_s(proc), time.monotonic()
             threads0 = _thread_cpu_s(proc, not_view)
             all0 = _thread_cpu_s(proc, set())
+            recorder0 = sum(v for k, v in all0.items() if k in recorder_ids)
             produced0 = {k: d.sample_count for k, d in (("camera", rig.camera), ("tactile", rig.tactile)) if d}
             start_ns, dev_start_ns = time.monotonic_ns(), rig.clock.now_ns()
             time.sleep(args.seconds)
             elapsed = time.monotonic() - t0
             view_cpu = (_cpu_s(proc) - c0) / elapsed
             threads1 = _thread_cpu_s(proc, not_view)
-            by_name = _cpu_by_thread_name(all0, _thread_cpu_s(proc, set()), elapsed)
+            all1 = _thread_cpu_s(proc, set())
+            by_name = _cpu_by_thread_name(all0, all1, elapsed)
+            recorder_cpu = (sum(v for k, v in all1.items() if k in recorder_ids) - recorder0) / elapsed
             # the view's and viser's threads (new ones count from zero): the streaming cost itself
             view_threads_cpu = sum(v - threads0.get(k, 0.0) for k, v in threads1.items()) / elapsed
             end_ns, dev_end_ns = time.monotonic_ns(), rig.clock.now_ns()
@@ -544,6 +555,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             demo.check()
             time.sleep(max(0.0, ARRIVAL_TAIL_S - (time.monotonic_ns() - end_ns) / 1e9))
             client.close()
+            if client.error is not None:  # a dead client would read as images the view did not deliver
+                err = client.error
+                raise CommunicationError(
+                    f"the bench's websocket client stopped during the measurement: {type(err).__name__}: {err}"
+                )
             streams: dict[str, Any] = {}
             for name in IMAGE_STREAMS:
                 device = rig.camera if name == "wrist" else rig.tactile
@@ -615,6 +631,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "server_cpu_cost_cores": cost,
         # CPU of the view's own threads and viser's (encoding, websocket), measured per thread
         "view_threads_cpu_cores": view_threads_cpu,
+        # CPU of the recorder's threads with --record (in server_cpu_cost_cores, not in the view's), else None
+        "recorder_threads_cpu_cores": recorder_cpu if recording is not None else None,
         # every thread of the process while streaming (the simulation and the bench's client too), by name
         "thread_cpu_cores": by_name,
         "server_cpu_ms_per_frame": 1000.0 * view_threads_cpu / frames_per_s if frames_per_s > 0 else None,

@@ -236,6 +236,10 @@ class LiveView:
         self._stop = threading.Event()
         self._wake = threading.Event()  # a client connected, or the runtime changed
         self._lock = threading.Lock()
+        #: serialises the hand-control callbacks, which viser runs concurrently on its worker pool: each
+        #: reads the controls and sends its command as one step, so an older gizmo pose or a stale toggle
+        #: never lands after a newer one (re-entrant: switching the box off from inside runs the toggle)
+        self._hand_cmd_lock = threading.RLock()
         self.stats: dict[str, StreamStats] = {k: StreamStats() for k in IMAGE_STREAMS}
         self._plot: deque[tuple[float, float, float, float]] = deque()
         self._t0 = time.monotonic()
@@ -424,6 +428,10 @@ class LiveView:
             self._hand.value = False  # type: ignore[misc]  # runs _on_hand_toggle with False
 
     def _on_hand_toggle(self) -> None:
+        with self._hand_cmd_lock:
+            self._toggle_hand()
+
+    def _toggle_hand(self) -> None:
         if not self._hand.value:
             self._gizmo.visible = False
             with self._lock:
@@ -441,6 +449,8 @@ class LiveView:
             wxyz, pos = T_to_wxyz_pos(rig.arm.current_pose())
         except FarmError as err:
             self._set_hand_off(f"hand control unavailable: {err}")
+            return
+        if not self._hand.value:  # switched off again while the pose was read: that came later, it stands
             return
         self._gizmo.wxyz, self._gizmo.position = wxyz, pos
         self._gizmo.visible = True
@@ -468,15 +478,19 @@ class LiveView:
         return True
 
     def _on_gizmo(self) -> None:
-        self._send_arm_target(wxyz_pos_to_T(self._gizmo.wxyz, self._gizmo.position))
+        with self._hand_cmd_lock:  # the gizmo's pose as it is now, not as it was when the event came
+            self._send_arm_target(wxyz_pos_to_T(self._gizmo.wxyz, self._gizmo.position))
 
     def _on_nudge(self, option: str) -> None:
-        if not self.hand_control or len(option) != 2 or option[0] not in "xyz" or option[1] not in "+-":
+        if len(option) != 2 or option[0] not in "xyz" or option[1] not in "+-":
             return
-        pos = np.array(self._gizmo.position, dtype=np.float64)
-        pos["xyz".index(option[0])] += self.config.nudge_step_m * (1.0 if option[1] == "+" else -1.0)
-        if self._send_arm_target(wxyz_pos_to_T(self._gizmo.wxyz, pos)):
-            self._gizmo.position = pos
+        with self._hand_cmd_lock:  # two quick clicks make two steps
+            if not self.hand_control:
+                return
+            pos = np.array(self._gizmo.position, dtype=np.float64)
+            pos["xyz".index(option[0])] += self.config.nudge_step_m * (1.0 if option[1] == "+" else -1.0)
+            if self._send_arm_target(wxyz_pos_to_T(self._gizmo.wxyz, pos)):
+                self._gizmo.position = pos
 
     def _on_grip_targets(self) -> None:
         with self._lock:
@@ -503,9 +517,9 @@ class LiveView:
     # -- the threads --------------------------------------------------------------------------------
     def _idle(self) -> bool:
         """True (after waiting ``idle_poll_s``) when no browser is connected and hand control is off."""
+        self._wake.clear()  # before looking: a client that connects from here on wakes the wait below
         if self.server.get_clients() or self._hand.value:
             return False
-        self._wake.clear()
         self._wake.wait(self.config.idle_poll_s)
         return True
 
@@ -562,8 +576,9 @@ class LiveView:
 
     @property
     def feats_skipped(self) -> int:
-        """Tactile frames FEATS had no time for: a newer frame took the place of one that had waited
-        ``feats_max_wait_s``, or a worker finished a frame after a newer one had been shown."""
+        """Tactile frames FEATS had no time for: a newer frame took the place of a waiting one (after
+        ``feats_max_wait_s`` while the workers keep up on average, at once while they do not), or a worker
+        finished a frame after a newer one had been shown."""
         return self._feats_backlog.dropped + self._skipped_late
 
     # -- reading samples ------------------------------------------------------------------------------
@@ -753,7 +768,7 @@ class LiveView:
         """Hand ``frame`` of ``rig`` to the ``live-feats-run`` workers (started on first use)."""
         self._feats_backlog.put((rig, frame), time.monotonic_ns())
         with self._feats_threads_lock:
-            while len(self._feats_threads) < self._feats_backlog.workers:
+            while not self._stop.is_set() and len(self._feats_threads) < self._feats_backlog.workers:
                 th = threading.Thread(target=self._feats_loop, name="live-feats-run", daemon=True)
                 self._feats_threads.append(th)
                 th.start()
@@ -784,6 +799,8 @@ class LiveView:
                 continue
             rig, frame = job
             try:
+                # a sensor's own pipeline is built on first use (seconds): not an estimate's time
+                self._pipeline_for(rig)
                 t0 = time.monotonic_ns()
                 grid, fz, source = self.force_of(frame, rig)
                 self._feats_backlog.done(time.monotonic_ns() - t0)
@@ -825,8 +842,12 @@ class LiveView:
             controller = self._controller if self._controller_rig is rig else None
         target_force = 0.0
         if controller is not None and self._hand.value:
-            status = controller.step(fz, t_ns=frame.t_ns)
-            target_force = float(status.target_force_n or 0.0)
+            try:
+                status = controller.step(fz, t_ns=frame.t_ns)
+            except FarmError as err:  # the gripper went away: hand control ends, the images keep flowing
+                self._set_hand_off(f"hand control stopped: {err}")
+            else:
+                target_force = float(status.target_force_n or 0.0)
         width_mm = self._last_width_mm
         if rig.gripper is not None and rig.gripper.connected:
             with contextlib.suppress(FarmError):
@@ -905,6 +926,8 @@ class LiveView:
             with contextlib.suppress(Exception):
                 self._unsubscribe()
         self._feats_backlog.wake_all()
-        for th in [*self._threads, *self._feats_threads]:
+        with self._feats_threads_lock:  # no worker starts after _stop is set, so this list is complete
+            workers = list(self._feats_threads)
+        for th in [*self._threads, *workers, *([self._loader] if self._loader is not None else [])]:
             th.join(timeout=2.0)
         self.server.stop()

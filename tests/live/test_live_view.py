@@ -227,6 +227,34 @@ def test_hand_control_refuses_without_a_person_or_after_estop(tmp_path: Path) ->
         runtime.close()
 
 
+def test_hand_control_ends_when_the_gripper_fails_and_the_images_keep_flowing(tmp_path: Path) -> None:
+    """A gripper that stops answering (unplugged) refuses the hand controller's command: hand control
+    switches off and says why, and the tactile and force images go on at the sensor's rate."""
+    runtime = LabRuntime(_rig)
+    runtime.start()
+    view = LiveView(runtime, _config(tmp_path, resend_unchanged=True))
+    arrivals, on_message = image_arrivals(view)
+    client = ViserClient(f"ws://127.0.0.1:{view.port}", on_message).start()
+    try:
+        _wait(lambda: view.n_clients() == 1, 20, "viser to count the client")
+        client.send("GuiUpdateMessage", uuid=view.control_ids()["hand"], updates={"value": True})
+        _wait(lambda: view.hand_control, 10, "hand control to switch on")
+        rig = runtime.rig
+        assert rig is not None and rig.gripper is not None
+        rig.gripper.disconnect()
+        _wait(lambda: not view.hand_control, 10, "the refused command to switch hand control off")
+        assert str(view._hand_md.content).startswith("hand control stopped:"), view._hand_md.content
+        before = len(arrivals["normal_z"])
+        time.sleep(2.0)
+        after = len(arrivals["normal_z"])
+    finally:
+        client.close()
+        view.close()
+        runtime.close()
+    # 25 Hz sensor: about 50 force images in 2 s (a failing step used to stall the force thread 1 s a frame)
+    assert after - before >= 15, (before, after)
+
+
 def test_feats_loads_in_the_background_while_images_keep_flowing(
     rig: Rig, tmp_path: Path, gelsight_fixtures: Path
 ) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from app.bench import stream as stream_bench
 from app.live.view import IMAGE_STREAMS
-from farm_core.errors import DeviceError
+from farm_core.errors import CommunicationError, DeviceError
 from farm_core.force.estimator import feats_device
 
 
@@ -47,6 +47,7 @@ def test_stream_bench_reports_every_stream_with_its_rates() -> None:
     # the simulation runs on the demonstration's thread, the view on its own named threads
     assert res["thread_cpu_cores"]["expert-demo"] > 0 and res["thread_cpu_cores"]["live-images"] > 0
     assert res["recording"] is None and res["feats_frames_per_s"] == {"computed": 0.0, "shared": 0.0}
+    assert res["recorder_threads_cpu_cores"] is None
     assert res["feats_skipped"] == 0  # no estimator: nothing to skip
     # the machine's own CPU shares over the window (Linux reports the hypervisor's steal)
     assert 0.0 <= res["host_cpu_idle_fraction"] < 1.0 and 0.0 <= res["host_cpu_steal_fraction"] < 1.0
@@ -68,6 +69,10 @@ def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
     assert feats["computed"] > 0 and feats["shared"] > 0
     # every estimate the two readers asked for was made once: the forward passes are at most one per frame
     assert feats["computed"] <= res["produced_fps"]["tactile"] * 1.05
+    # the recorder's threads are counted on their own, not as the view's streaming cost
+    assert res["recorder_threads_cpu_cores"] > 0
+    by_name = sum(v for k, v in res["thread_cpu_cores"].items() if k.startswith("rec-"))
+    assert abs(res["recorder_threads_cpu_cores"] - by_name) < 0.01  # the threads named rec-*, whatever they are
 
 
 def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -79,4 +84,21 @@ def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.Mon
 
     monkeypatch.setattr(stream_bench.ExpertDemo, "_demonstrate", fail)
     with pytest.raises(DeviceError, match="demonstration stopped: RuntimeError: no OpenGL context"):
+        stream_bench.run(_args(no_feats=True))
+
+
+def test_stream_bench_fails_when_its_client_stops(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A websocket client that stops (a frame it cannot read, a closed socket) receives nothing more: the
+    bench says so instead of reporting the missing images as the view's."""
+    decode = stream_bench.decode_frame
+    frames = [0]
+
+    def fail_after_a_few(frame: bytes) -> list[dict[str, object]]:
+        frames[0] += 1
+        if frames[0] > 20:
+            raise ValueError("unreadable frame")
+        return decode(frame)
+
+    monkeypatch.setattr(stream_bench, "decode_frame", fail_after_a_few)
+    with pytest.raises(CommunicationError, match="websocket client stopped during the measurement: ValueError"):
         stream_bench.run(_args(no_feats=True))
