@@ -738,7 +738,11 @@ class LiveView:
         """Force grid (3x24x32, N per cell, normal negative when pressing), total normal force (N) and the
         source (``feats`` | ``ground truth`` | ``none``) for one tactile frame of ``rig`` (runs FEATS on the
         caller's thread when it is loaded, registered to the rig's tactile marker reference if it has one)."""
-        pipe = self._pipeline_for(rig)
+        return self._force_with(self._pipeline_for(rig), frame)
+
+    @staticmethod
+    def _force_with(pipe: Any, frame: TactileFrame) -> tuple[npt.NDArray[np.float64] | None, float | None, str]:
+        """:meth:`force_of` with the pipeline already picked (None: FEATS not loaded)."""
         if pipe is not None and frame.image is not None:
             tf = pipe(frame)
             return np.asarray(tf.estimate.grid_n, dtype=np.float64), float(tf.normal_force_n), "feats"
@@ -800,9 +804,9 @@ class LiveView:
             rig, frame = job
             try:
                 # a sensor's own pipeline is built on first use (seconds): not an estimate's time
-                self._pipeline_for(rig)
+                pipe = self._pipeline_for(rig)
                 t0 = time.monotonic_ns()
-                grid, fz, source = self.force_of(frame, rig)
+                grid, fz, source = self._force_with(pipe, frame)
                 self._feats_backlog.done(time.monotonic_ns() - t0)
                 self._apply_in_order(rig, frame, grid, fz, source)
             except Exception:
