@@ -56,6 +56,7 @@ from farm_core.recording.episode import (
     write_meta,
 )
 from farm_core.recording.reader import METADATA_NAME
+from farm_core.recording.sink_warnings import limit_sink_warnings
 from farm_core.recording.stats import StatsConfig, compute_stream_stats
 
 log = logging.getLogger(__name__)
@@ -347,6 +348,7 @@ class Recorder:
         derived: list[DerivedStream] | None = None,
         mode: Literal["thread", "pump"] = "thread",
     ) -> None:
+        limit_sink_warnings()  # a full disk: one warning from the SDK, not one per message after it
         self.rig = rig
         self.root = Path(root)
         self.config = config or RecorderConfig()

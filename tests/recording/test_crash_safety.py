@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ PRELUDE = textwrap.dedent(
     rig = build_rig(RigConfig(name="sim-crash", kind="sim", sim={"camera_width": 212, "camera_height": 120}))
     rig.connect()
     world = rig.extras["world"]
-    rec = Recorder(rig, root, RecorderConfig(flush_interval_s=0.2), mode="pump")
+    rec = Recorder(rig, root, RecorderConfig(flush_interval_s=0.2{config}), mode="pump")
     world.add_post_step_hook(lambda w: rec.pump())
     def say(*parts):
         print(*parts, flush=True)
@@ -35,33 +36,56 @@ PRELUDE = textwrap.dedent(
 )
 
 
-def _spawn(code: str, root: Path, limit_bytes: int | None = None) -> subprocess.Popen[str]:
-    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(REPO))
-    if limit_bytes is not None:
-        code = (
-            "import resource, signal\n"
-            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
-            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit_bytes}, {limit_bytes}))\n" + code
+def _prelude(config: str = "") -> str:
+    """:data:`PRELUDE` with ``config`` (keyword arguments after a comma) added to its RecorderConfig."""
+    return PRELUDE.replace("{config}", config)
+
+
+class _Child:
+    """A recording subprocess; its standard error goes to a file: a pipe that is only read at the end blocks
+    the child once it fills."""
+
+    def __init__(self, code: str, root: Path, limit_bytes: int | None = None) -> None:
+        env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(REPO))
+        if limit_bytes is not None:
+            code = (
+                "import resource, signal\n"
+                "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+                f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit_bytes}, {limit_bytes}))\n" + code
+            )
+        self.stderr_file = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115  # open while the child runs: end() closes it
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, str(root)],
+            stdout=subprocess.PIPE,
+            stderr=self.stderr_file,
+            text=True,
+            env=env,
         )
-    return subprocess.Popen(
-        [sys.executable, "-c", code, str(root)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-    )
 
+    def stderr(self) -> str:
+        self.stderr_file.seek(0)
+        return self.stderr_file.read()
 
-def _wait_for(proc: subprocess.Popen[str], prefix: str, timeout_s: float) -> str:
-    deadline = time.monotonic() + timeout_s
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            raise AssertionError(f"process ended before '{prefix}': {proc.stderr.read() if proc.stderr else ''}")
-        if line.startswith(prefix):
-            return line.strip()
-    raise AssertionError(f"no '{prefix}' within {timeout_s} s")
+    def wait_for(self, prefix: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise AssertionError(f"process ended before '{prefix}': {self.stderr()}")
+            if line.startswith(prefix):
+                return line.strip()
+        raise AssertionError(f"no '{prefix}' within {timeout_s} s")
+
+    def end(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.stderr_file.close()
 
 
 def test_kill_9_mid_episode_keeps_saved_and_marks_interrupted(tmp_path: Path) -> None:
-    code = PRELUDE + textwrap.dedent(
+    code = _prelude() + textwrap.dedent(
         """
         rec.start(task="plant", operator="crash")
         world.step_for(0.5)
@@ -76,18 +100,16 @@ def test_kill_9_mid_episode_keeps_saved_and_marks_interrupted(tmp_path: Path) ->
             say("MORE")
         """
     )
-    proc = _spawn(code, tmp_path)
+    child = _Child(code, tmp_path)
     try:
-        saved_id = _wait_for(proc, "SAVED", 120).split()[1]
-        flushed_t_ns = int(_wait_for(proc, "FLUSHED", 60).split()[1])
-        _wait_for(proc, "MORE", 30)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
+        saved_id = child.wait_for("SAVED", 120).split()[1]
+        flushed_t_ns = int(child.wait_for("FLUSHED", 60).split()[1])
+        child.wait_for("MORE", 30)
+        child.proc.send_signal(signal.SIGKILL)
+        child.proc.wait(10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+        child.end()
+    assert child.proc.returncode == -signal.SIGKILL
     folders = sorted(p.name for p in tmp_path.iterdir())
     assert len(folders) == 2 and folders[0] == saved_id
     interrupted = tmp_path / folders[1]
@@ -116,7 +138,9 @@ def test_kill_9_mid_episode_keeps_saved_and_marks_interrupted(tmp_path: Path) ->
 
 
 def test_full_disk_fails_the_episode_and_keeps_the_rest(tmp_path: Path) -> None:
-    code = PRELUDE + textwrap.dedent(
+    # small chunks are written while messages are logged, between flushes: the SDK warns on each message
+    # after the first failed write until the next flush finds the failure
+    code = _prelude(", chunk_size_bytes=1 << 16") + textwrap.dedent(
         """
         rec.start(task="plant", operator="disk")
         world.step_for(0.3)
@@ -132,16 +156,18 @@ def test_full_disk_fails_the_episode_and_keeps_the_rest(tmp_path: Path) -> None:
             say("RESULT", json.dumps({"raised": type(err).__name__, "message": str(err)}))
         """
     )
-    proc = _spawn(code, tmp_path, limit_bytes=1_000_000)
+    child = _Child(code, tmp_path, limit_bytes=1_000_000)
     try:
-        saved_id = _wait_for(proc, "SAVED", 120).split()[1]
-        result = json.loads(_wait_for(proc, "RESULT", 120).split(" ", 1)[1])
-        proc.wait(30)
+        saved_id = child.wait_for("SAVED", 120).split()[1]
+        result = json.loads(child.wait_for("RESULT", 120).split(" ", 1)[1])
+        child.proc.wait(30)
+        stderr = child.stderr()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        child.end()
     assert result["raised"] == "DataError" and "disk may be full" in result["message"]
+    # the SDK's warning for each message written after the failure shows once (farm_core.recording.sink_warnings)
+    sdk_warnings = [line for line in stderr.splitlines() if line.startswith("error logging message")]
+    assert len(sdk_warnings) == len(set(sdk_warnings)), sdk_warnings[:5]
     metas = {m.episode_id: m for m in scan_episodes(tmp_path)}
     assert metas[saved_id].status == "complete"
     assert not read_episode(tmp_path / saved_id).truncated
