@@ -7,10 +7,11 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import pytest
 
@@ -52,6 +53,11 @@ def test_settings_are_validated() -> None:
         FrankyArm.from_settings("a", {"hostname": "x"})
 
 
+def _drain(stream: IO[str]) -> None:
+    for _ in stream:
+        pass
+
+
 def _serve(cmd: list[str]) -> Iterator[None]:
     env = dict(os.environ, MUJOCO_GL="egl")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO)
@@ -64,6 +70,8 @@ def _serve(cmd: list[str]) -> Iterator[None]:
                 pytest.fail(f"the simulator exited with {proc.wait()}")
             if "Connect to the server" in line:
                 break
+        # the server goes on writing (warnings, per connection): a pipe nobody reads would block it once full
+        threading.Thread(target=_drain, args=(proc.stdout,), name="emulator-output", daemon=True).start()
         yield None
     finally:
         proc.terminate()
