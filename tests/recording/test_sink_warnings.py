@@ -52,7 +52,7 @@ def test_a_full_disk_gives_one_sdk_warning_per_kind_not_one_per_message(caplog: 
     try:
         chan = Channel("/x", message_encoding="json", context=ctx)
         with caplog.at_level(logging.WARNING, logger=SINK_LOGGER):
-            for _ in range(300):  # about 68 kB: four chunks' worth
+            for _ in range(300):  # several chunks' worth: chunks are written, and fail, while messages are logged
                 chan.log(b'{"a": "' + os.urandom(100).hex().encode() + b'"}')
         with pytest.raises(Exception, match="MCAP error"):
             writer.flush()
