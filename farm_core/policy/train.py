@@ -6,6 +6,13 @@ Output folder layout::
     OUT/metrics.jsonl            one JSON object per logged step
     OUT/checkpoints/step-NNNNNNN config.json + model.safetensors (EMA weights) + training state
     OUT/checkpoints/LATEST       name of the newest checkpoint
+
+The randomness of a step (the diffusion noise and timesteps, the random crop offsets) is drawn for the
+whole global batch from a generator seeded by the seed and the step, and each process takes its rows.
+Under ``torchrun`` (:mod:`farm_core.policy.distributed`) N processes at batch B therefore train the same
+run as one process at batch N x B, up to the order of floating-point sums: the same samples, the same
+noise, the gradients averaged by DistributedDataParallel. Only rank 0 writes metrics and checkpoints; every
+rank resumes from rank 0's latest checkpoint.
 """
 
 from __future__ import annotations
@@ -17,18 +24,21 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager, ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
+import numpy as np
 import torch
 from diffusers.optimization import get_scheduler
+from torch import Tensor, nn
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from farm_core.atomic_files import write_text_atomic
-from farm_core.errors import ConfigurationError
+from farm_core.datasets.schema import ACTION, STATE
+from farm_core.errors import ConfigurationError, DataError
 from farm_core.policy.checkpoint import (
     latest_training_checkpoint,
     load_training_state,
@@ -38,6 +48,16 @@ from farm_core.policy.checkpoint import (
 from farm_core.policy.config import PolicyConfig, TrainConfig
 from farm_core.policy.data import WindowSource
 from farm_core.policy.diffusion import DiffusionPolicy
+from farm_core.policy.distributed import (
+    DistributedContext,
+    ShardedBatchSampler,
+    barrier,
+    context_from_env,
+    mean_across,
+    resolve_device,
+    setup,
+    wrap_data_parallel,
+)
 from farm_core.policy.ema import EMA
 from farm_core.previous_runs import PREVIOUS_RUNS_DIR, archive_outputs
 
@@ -65,6 +85,8 @@ class TrainResult:
     seconds: float
     device: str
     params: int
+    #: processes that trained together (the batch of the run is ``world_size`` x the configured batch)
+    world_size: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -77,6 +99,7 @@ class TrainResult:
             "seconds": round(self.seconds, 3),
             "device": self.device,
             "params": self.params,
+            "world_size": self.world_size,
         }
 
 
@@ -96,6 +119,98 @@ def autocast_context(cfg: TrainConfig, device: torch.device) -> AbstractContextM
     return nullcontext()
 
 
+def step_generator(seed: int, step: int) -> torch.Generator:
+    """The CPU generator of the randomness of optimisation step ``step`` (counted from 0) of a run seeded
+    ``seed``: the same in every process, independent of the data sampler's generator."""
+    state = np.random.SeedSequence([seed % 2**63, step, 0x5EED]).generate_state(1, dtype=np.uint64)
+    return torch.Generator().manual_seed(int(state[0] >> np.uint64(1)))
+
+
+@dataclass
+class StepDraws:
+    """The random numbers of one step for one process's rows: noise ``(b, horizon, action_dim)``,
+    timesteps ``(b,)`` and, per randomly cropped image feature, the crop offsets ``(top, left)`` each
+    ``(b, n_obs)``."""
+
+    noise: Tensor
+    timesteps: Tensor
+    crops: dict[str, tuple[Tensor, Tensor]]
+
+
+def draw_step(
+    config: PolicyConfig,
+    generator: torch.Generator,
+    global_batch: int,
+    rows: slice,
+    image_hw: tuple[int, int] | None,
+) -> StepDraws:
+    """Draw the step's randomness for all ``global_batch`` rows (noise, then timesteps, in the order of
+    :meth:`DiffusionPolicy.compute_loss`, then the crop offsets when ``image_hw`` is larger than the crop)
+    and keep ``rows``: a process gets the numbers its rows get in a one-process run of the global batch."""
+    noise = torch.randn((global_batch, config.horizon, config.action_dim), generator=generator)
+    timesteps = torch.randint(0, config.num_train_timesteps, (global_batch,), generator=generator).long()
+    crops: dict[str, tuple[Tensor, Tensor]] = {}
+    if image_hw is not None and config.crop_is_random and tuple(config.crop_shape) != image_hw:
+        (h, w), (ch, cw) = image_hw, config.crop_shape
+        for name in config.image_features:
+            top = torch.randint(0, h - ch + 1, (global_batch, config.n_obs_steps), generator=generator)
+            left = torch.randint(0, w - cw + 1, (global_batch, config.n_obs_steps), generator=generator)
+            crops[name] = (top[rows], left[rows])
+    return StepDraws(noise[rows], timesteps[rows], crops)
+
+
+def crop_images(batch: Mapping[str, Tensor], draws: StepDraws, size: tuple[int, int]) -> dict[str, Tensor]:
+    """``batch`` with each image ``(b, n_obs, C, H, W)`` of ``draws.crops`` cut to ``size`` at its offsets
+    (each image of each step its own crop, as the encoder's random crop does; the encoder leaves images
+    of the crop size as they are)."""
+    out = dict(batch)
+    ch, cw = size
+    for name, (top, left) in draws.crops.items():
+        x = batch[name]
+        tops, lefts = top.tolist(), left.tolist()
+        out[name] = torch.stack(
+            [
+                torch.stack(
+                    [x[i, j, :, t : t + ch, lf : lf + cw] for j, (t, lf) in enumerate(zip(ti, li, strict=True))]
+                )
+                for i, (ti, li) in enumerate(zip(tops, lefts, strict=True))
+            ]
+        )
+    return out
+
+
+def diffusion_loss(policy: DiffusionPolicy, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
+    """:meth:`DiffusionPolicy.compute_loss` with the noise and timesteps given instead of drawn: equal to
+    it when they are what it would draw (a test holds the two together)."""
+    cfg = policy.config
+    if batch[ACTION].shape[1] != cfg.horizon or batch[STATE].shape[1] != cfg.n_obs_steps:
+        raise DataError(
+            f"batch has action horizon {batch[ACTION].shape[1]} and {batch[STATE].shape[1]} observation steps; "
+            f"the policy needs {cfg.horizon} and {cfg.n_obs_steps}: build the WindowDataset with those"
+        )
+    nb = policy.normalize_batch(batch)
+    global_cond = policy.global_conditioning(nb)
+    trajectory = nb[ACTION]
+    noisy = policy.noise_scheduler.add_noise(trajectory, noise, timesteps)  # type: ignore[arg-type]
+    pred = policy.unet(noisy, timesteps, global_cond)
+    target = noise if cfg.prediction_type == "epsilon" else trajectory
+    loss = torch.nn.functional.mse_loss(pred.float(), target, reduction="none")
+    if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
+        loss = loss * (~batch["action_is_pad"]).unsqueeze(-1)
+    return loss.mean()
+
+
+class _LossModule(nn.Module):
+    """The policy's training loss as a module's forward, so that DistributedDataParallel can wrap it."""
+
+    def __init__(self, policy: DiffusionPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
+        return diffusion_loss(self.policy, batch, noise, timesteps)
+
+
 def archive_previous_run(out_dir: Path) -> Path | None:
     """Move an earlier run's checkpoints, metrics and result summary in ``out_dir`` to
     ``out_dir/previous-runs/<UTC time>/`` so that a run starting over there overwrites nothing; returns
@@ -108,6 +223,11 @@ class Trainer:
 
     ``dataset`` is any :class:`~farm_core.policy.data.WindowSource` whose windows have the policy's
     horizons; its ``stats`` become the policy's normalisation statistics.
+
+    ``distributed`` (default: what ``torchrun`` put in the environment) makes this process one of a
+    data-parallel run: it joins the process group, trains on its shard of every global batch of
+    ``world_size x batch_size`` under DistributedDataParallel, and writes nothing unless it is rank 0.
+    ``self.policy`` is always the plain module (EMA, checkpoints and inference use it).
     """
 
     def __init__(
@@ -119,6 +239,7 @@ class Trainer:
         device: str | torch.device | None = None,
         resume: bool = True,
         dataset_path: str | None = None,
+        distributed: DistributedContext | None = None,
     ) -> None:
         if dataset.variant != policy_config.variant:
             raise ConfigurationError(
@@ -131,10 +252,12 @@ class Trainer:
         self.tcfg = train_config
         self.dataset = dataset
         self.out_dir = Path(out_dir)
+        self.dist = distributed if distributed is not None else context_from_env()
+        self.device = resolve_device(device, self.dist)
+        setup(self.dist, self.device)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.device = torch.device(device) if device is not None else default_device()
         self.dataset_path = dataset_path
-        torch.manual_seed(train_config.seed)
+        torch.manual_seed(train_config.seed)  # the same initial weights in every process
         self.policy = DiffusionPolicy(policy_config, dataset.stats).to(self.device)
         for enc in self.policy.rgb_encoders:
             enc.use_channels_last()  # type: ignore[operator]
@@ -154,8 +277,11 @@ class Trainer:
         self.archived_to: Path | None = None
         if resume:
             self._maybe_resume()
-        else:
+        elif self.dist.is_main:
             self.archived_to = archive_previous_run(self.out_dir)
+        self._seed_other_ranks()
+        barrier(self.dist, self.device)  # rank 0 has archived, every rank has read the checkpoint
+        self._loss: nn.Module = wrap_data_parallel(_LossModule(self.policy), self.dist, self.device)
 
     # ------------------------------------------------------------------ resume
     def _maybe_resume(self) -> None:
@@ -176,11 +302,19 @@ class Trainer:
             self.ema.optimization_step = ema_step
         if "torch" in rng:
             torch.set_rng_state(rng["torch"])
-        if "cuda" in rng and torch.cuda.is_available():
-            torch.cuda.set_rng_state(rng["cuda"])
+        if "cuda" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
         self.step = step
         self.resumed_from = folder
         log.info("resumed from %s at step %d", folder, step)
+
+    def _seed_other_ranks(self) -> None:
+        """Give ranks other than 0 global RNG streams of their own (rank 0 keeps the one-process stream,
+        which checkpoints save): anything drawn from the global RNG then differs between the shards."""
+        if self.dist.is_main:
+            return
+        state = np.random.SeedSequence([self.tcfg.seed % 2**63, self.step, self.dist.rank, 0xDA7A]).generate_state(1)
+        torch.manual_seed(int(state[0]))
 
     def _prepare_metrics(self, path: Path) -> None:
         """A fresh run starts a new metrics file; a resumed one keeps the records up to its step (records
@@ -200,38 +334,52 @@ class Trainer:
     def _rng_state(self) -> dict[str, torch.Tensor]:
         rng = {"torch": torch.get_rng_state()}
         if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state()
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return rng
 
     # -------------------------------------------------------------------- loop
     def batches(self, n_steps: int) -> Iterator[dict[str, torch.Tensor]]:
-        """``n_steps`` random batches (sampling with replacement, seeded by seed and start step)."""
+        """``n_steps`` random batches of ``batch_size`` (sampling with replacement, seeded by seed and start
+        step). In a data-parallel run every process draws the same ``world_size x batch_size`` indices per
+        step and loads only its slice of them."""
         if n_steps <= 0:
             return
         gen = torch.Generator().manual_seed(self.tcfg.seed * 1_000_003 + self.step)
+        world = self.dist.world_size
         sampler = RandomSampler(
             self.dataset,
             replacement=True,
-            num_samples=n_steps * self.tcfg.batch_size,
+            num_samples=n_steps * self.tcfg.batch_size * world,
             generator=gen,
         )
         loader: DataLoader[dict[str, torch.Tensor]] = DataLoader(
             self.dataset,  # type: ignore[arg-type]
-            batch_size=self.tcfg.batch_size,
-            sampler=sampler,
+            batch_sampler=ShardedBatchSampler(sampler, self.tcfg.batch_size, self.dist),
             num_workers=self.tcfg.num_workers,
-            drop_last=True,
             pin_memory=self.device.type == "cuda",
             persistent_workers=False,
         )
         for batch in loader:
             yield {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
+    def _step_inputs(self, batch: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """This process's batch (randomly cropped when the policy crops at random), noise and timesteps of
+        the current step, drawn as for the global batch (see :func:`draw_step`)."""
+        local = int(batch[ACTION].shape[0])
+        images = [batch[n] for n in self.pcfg.image_features if n in batch]
+        hw = (int(images[0].shape[-2]), int(images[0].shape[-1])) if images else None
+        gen = step_generator(self.tcfg.seed, self.step)
+        draws = draw_step(self.pcfg, gen, local * self.dist.world_size, self.dist.rows(local), hw)
+        cropped = crop_images(batch, draws, self.pcfg.crop_shape) if draws.crops else dict(batch)
+        return cropped, draws.noise.to(self.device), draws.timesteps.to(self.device)
+
     def train_step(self, batch: Mapping[str, torch.Tensor]) -> tuple[float, float]:
-        """One optimisation step; returns ``(loss, gradient norm before clipping)``."""
+        """One optimisation step; returns ``(loss, gradient norm before clipping)``, the loss being the
+        mean over the processes of a data-parallel run (the same numbers in every process)."""
         self.policy.train()
+        inputs, noise, timesteps = self._step_inputs(batch)
         with autocast_context(self.tcfg, self.device):
-            loss = self.policy.compute_loss(batch)
+            loss = self._loss(inputs, noise, timesteps)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(
@@ -242,9 +390,10 @@ class Trainer:
         if self.ema is not None:
             self.ema.step()
         self.step += 1
-        return float(loss.detach()), float(grad_norm)
+        return mean_across(self.dist, loss.detach()), float(grad_norm)
 
     def save(self) -> Path:
+        """Write a training checkpoint of the current step (call it in rank 0 only)."""
         extra = {
             "dataset": self.dataset_path,
             "dataset_features": {k: v.to_dict() for k, v in self.dataset.features.items()},
@@ -262,29 +411,52 @@ class Trainer:
             extra=extra,
         )
 
+    def _record(self, window: list[float], grad_norm: float, t0: float, t_log: float) -> dict[str, Any]:
+        """The metrics record of the steps in ``window`` (throughput counts every process's samples)."""
+        now = time.perf_counter()
+        return {
+            "step": self.step,
+            "loss": sum(window) / len(window),
+            "grad_norm": grad_norm,
+            "lr": self.lr_scheduler.get_last_lr()[0],
+            "ema_decay": self.ema.decay if self.ema is not None else None,
+            "step_s": (now - t_log) / len(window),
+            "samples_per_s": len(window) * self.tcfg.batch_size * self.dist.world_size / max(now - t_log, 1e-9),
+            "time_s": now - t0,
+        }
+
     def run(
         self,
         progress: bool = True,
         on_metrics: Callable[[dict[str, Any]], None] | None = None,
     ) -> TrainResult:
         """Train up to ``train_config.steps``; logs every ``log_every``, saves every ``save_every`` and at
-        the end. Returns a summary; ``on_metrics`` gets every metrics record."""
+        the end. Returns a summary; ``on_metrics`` gets every metrics record. In a data-parallel run rank 0
+        alone shows progress, writes metrics and checkpoints and calls ``on_metrics``; every rank returns
+        the same summary once rank 0 has saved."""
         cfg = self.tcfg
+        main = self.dist.is_main
         start = self.step
-        remaining = max(0, cfg.steps - start)
         metrics_path = self.out_dir / METRICS_NAME
-        t0 = time.perf_counter()
+        t0 = t_log = time.perf_counter()
         first_loss: float | None = None
         last_loss: float | None = None
         checkpoint: Path | None = self.resumed_from
         window: list[float] = []
-        t_log = time.perf_counter()
         bar = tqdm(
-            total=cfg.steps, initial=start, file=sys.stderr, disable=not progress, desc="train", dynamic_ncols=True
+            total=cfg.steps,
+            initial=start,
+            file=sys.stderr,
+            disable=not (progress and main),
+            desc="train",
+            dynamic_ncols=True,
         )
-        self._prepare_metrics(metrics_path)
-        with metrics_path.open("a") as mf:
-            for batch in self.batches(remaining):
+        with ExitStack() as stack:
+            mf: IO[str] | None = None
+            if main:
+                self._prepare_metrics(metrics_path)
+                mf = stack.enter_context(metrics_path.open("a"))
+            for batch in self.batches(max(0, cfg.steps - start)):
                 loss, grad_norm = self.train_step(batch)
                 if not math.isfinite(loss):
                     raise ConfigurationError(
@@ -295,29 +467,36 @@ class Trainer:
                 window.append(loss)
                 bar.update(1)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                    now = time.perf_counter()
-                    record = {
-                        "step": self.step,
-                        "loss": sum(window) / len(window),
-                        "grad_norm": grad_norm,
-                        "lr": self.lr_scheduler.get_last_lr()[0],
-                        "ema_decay": self.ema.decay if self.ema is not None else None,
-                        "step_s": (now - t_log) / len(window),
-                        "samples_per_s": len(window) * cfg.batch_size / max(now - t_log, 1e-9),
-                        "time_s": now - t0,
-                    }
-                    mf.write(json.dumps(record) + "\n")
-                    mf.flush()
-                    bar.set_postfix(loss=f"{record['loss']:.4f}")
-                    if on_metrics is not None:
-                        on_metrics(record)
+                    record = self._record(window, grad_norm, t0, t_log)
+                    if mf is not None:
+                        mf.write(json.dumps(record) + "\n")
+                        mf.flush()
+                        bar.set_postfix(loss=f"{record['loss']:.4f}")
+                        if on_metrics is not None:
+                            on_metrics(record)
                     window = []
-                    t_log = now
-                if self.step % cfg.save_every == 0 or self.step == cfg.steps:
+                    t_log = time.perf_counter()
+                if main and (self.step % cfg.save_every == 0 or self.step == cfg.steps):
                     checkpoint = self.save()
         bar.close()
-        if checkpoint is None:  # nothing to do and nothing saved before: save the initial state
+        return self._finish(start, first_loss, last_loss, checkpoint, metrics_path, t0)
+
+    def _finish(
+        self,
+        start: int,
+        first_loss: float | None,
+        last_loss: float | None,
+        checkpoint: Path | None,
+        metrics_path: Path,
+        t0: float,
+    ) -> TrainResult:
+        """Save the initial state when nothing was trained or saved before (rank 0), wait for rank 0, and
+        summarise the run."""
+        if checkpoint is None and self.dist.is_main:
             checkpoint = self.save()
+        barrier(self.dist, self.device)
+        if not self.dist.is_main:
+            checkpoint = latest_training_checkpoint(self.out_dir)
         return TrainResult(
             step=self.step,
             start_step=start,
@@ -328,4 +507,5 @@ class Trainer:
             seconds=time.perf_counter() - t0,
             device=self.device.type,
             params=self.policy.num_parameters(),
+            world_size=self.dist.world_size,
         )

@@ -1,4 +1,10 @@
-"""``farm train``: train a FARM policy variant on a dataset built by ``farm dataset build``."""
+"""``farm train``: train a FARM policy variant on a dataset built by ``farm dataset build``.
+
+The same command runs data-parallel under ``torchrun --nproc-per-node N farm train ...`` (or
+``python -m torch.distributed.run ... -m app.cli.main train ...``): gloo on the CPU, NCCL on GPUs, each
+process at ``--batch-size`` (so N processes train at N x the batch), rank 0 alone writing the metrics,
+checkpoints and summary and printing the result (see :mod:`farm_core.policy.distributed`).
+"""
 
 from __future__ import annotations
 
@@ -24,7 +30,9 @@ def register(sub: Any) -> None:
         help="train a diffusion policy variant on a dataset (resumes from the latest checkpoint in --out)",
         description=(
             "Train the FARM diffusion policy or one of its baselines. Progress on standard error, metrics "
-            "as JSON lines in OUT/metrics.jsonl, checkpoints (safetensors + JSON) in OUT/checkpoints."
+            "as JSON lines in OUT/metrics.jsonl, checkpoints (safetensors + JSON) in OUT/checkpoints. "
+            "Under torchrun --nproc-per-node N it trains data-parallel: every process at --batch-size "
+            "(N processes train at N x the batch); rank 0 writes the outputs."
         ),
     )
     p.add_argument("--variant", required=True, choices=VARIANTS, help="policy variant (must match the dataset)")
@@ -38,15 +46,23 @@ def register(sub: Any) -> None:
         help="optimisation steps (preset default: smoke 300, paper 60000)",
     )
     p.add_argument(
-        "--batch-size", type=int_at_least(1), default=None, help="batch size (preset default: smoke 16, paper 64)"
+        "--batch-size",
+        type=int_at_least(1),
+        default=None,
+        help="batch size of each process (preset default: smoke 16, paper 64); under torchrun the run's batch is "
+        "N x this",
     )
     p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (preset default)")
     p.add_argument("--save-every", type=int_at_least(1), default=None, help="checkpoint every N steps (preset default)")
+    p.add_argument("--log-every", type=int_at_least(1), default=None, help="metrics record every N steps (preset)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--workers", type=int_at_least(0), default=None, help="data-loader worker processes (default 0)")
     p.add_argument("--mixed-precision", choices=("no", "bf16"), default=None, help="bf16 autocast (default: no)")
     p.add_argument(
-        "--device", type=torch_device, default=None, help="torch device (default: cuda when present, else cpu)"
+        "--device",
+        type=torch_device,
+        default=None,
+        help="torch device (default: cuda when present, else cpu; under torchrun cuda means GPU LOCAL_RANK)",
     )
     p.add_argument(
         "--no-resume",
@@ -65,7 +81,18 @@ def _open_dataset(path: Path, n_obs_steps: int, horizon: int) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from farm_core.policy.distributed import shutdown
+
+    try:
+        return _train(args)
+    finally:
+        shutdown()  # leaves the process group of a torchrun run (nothing to do alone)
+
+
+def _train(args: argparse.Namespace) -> int:
+    """Train as ``args`` say; in a torchrun run only rank 0 reports and writes the summary."""
     from farm_core.datasets.store import open_dataset
+    from farm_core.policy.distributed import context_from_env
     from farm_core.policy.train import RESULT_NAME, Trainer
 
     if args.device is not None and args.device.startswith("cuda"):
@@ -73,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
         if not torch.cuda.is_available():  # before the output folder is made
             raise ConfigurationError(f"--device {args.device}: torch sees no CUDA GPU here; use cpu")
+    ctx = context_from_env()
     store = open_dataset(args.dataset)
     if store.variant != args.variant:
         raise ConfigurationError(
@@ -86,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         lr=args.lr,
         save_every=args.save_every,
+        log_every=args.log_every,
         seed=args.seed,
         num_workers=args.workers,
         mixed_precision=args.mixed_precision,
@@ -99,16 +128,25 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         resume=not args.no_resume,
         dataset_path=str(Path(args.dataset).resolve()),
+        distributed=ctx,
     )
-    if trainer.resumed_from is not None:
+    if ctx.is_main and trainer.resumed_from is not None:
         sys.stderr.write(f"resuming from {trainer.resumed_from} (step {trainer.step})\n")
     if trainer.archived_to is not None:
         sys.stderr.write(f"starting over: the earlier run's checkpoints and metrics are now in {trainer.archived_to}\n")
+    if ctx.is_main and ctx.enabled:
+        sys.stderr.write(
+            f"data-parallel: {ctx.world_size} processes at batch {tcfg.batch_size} "
+            f"(global batch {ctx.world_size * tcfg.batch_size}) on {trainer.device.type}\n"
+        )
     result = trainer.run(progress=not args.no_progress)
+    if not ctx.is_main:
+        return 0
     out = {"variant": args.variant, "preset": args.preset, "dataset": str(args.dataset), **result.to_dict()}
     out["resumed_from"] = str(trainer.resumed_from) if trainer.resumed_from else None
     out["earlier_run_moved_to"] = str(trainer.archived_to) if trainer.archived_to else None
     out["batch_size"] = tcfg.batch_size
+    out["global_batch_size"] = tcfg.batch_size * ctx.world_size
     (Path(args.out) / RESULT_NAME).write_text(json.dumps(out, indent=2))
     emit(out, args.json)
     return 0
