@@ -53,9 +53,10 @@ from app.services.adapters import RecordingRequest, RolloutRequest, RolloutResul
 from app.services.errors import ConflictError, InvalidRequestError, NotFoundError
 from app.services.jobs import JobLive, JobManager, find_checkpoints, register_checkpoints
 from app.services.lab_runtime import EpisodeEnd, LabRuntime
-from app.services.metrics import equal_mass_w1, wilson_interval
 from app.services.rig_adapters import preload_policy_stack, preload_sensor_estimator, repair_interrupted_episode
 from farm_core.datasets.schema import check_variant
+from farm_core.errors import DataError
+from farm_core.eval.metrics import success_rate, w1_equal_mass
 
 log = logging.getLogger(__name__)
 
@@ -708,8 +709,11 @@ class Lab:
 
     def _on_rollout(self, run_id: int, r: RolloutResult, demo: list[list[float]] | None) -> None:
         w1 = r.w1_n
-        if w1 is None and demo and r.force_trace_n:
-            w1 = equal_mass_w1(demo, [r.force_trace_n])
+        if w1 is None and demo:
+            try:
+                w1 = w1_equal_mass(demo, [r.force_trace_n])
+            except DataError as err:  # the rollout is kept; only its W1 is unknown
+                log.warning("rollout %d of run %d: no W1 (%s)", r.index, run_id, err)
         with self.db.session() as s:
             outcome = None if r.success is None else (Outcome.success if r.success else Outcome.failure)
             s.add(
@@ -772,22 +776,21 @@ class Lab:
         """Success rate (manual label over automatic outcome) with a 95 % Wilson interval, and W1 (N)."""
         rollouts = self.list_rollouts(run_id)
         labelled = [r for r in rollouts if r.outcome is not None]
-        n_success = sum(1 for r in labelled if r.outcome == Outcome.success)
+        rate, ci95 = success_rate([r.outcome == Outcome.success for r in labelled])
         failures: dict[str, int] = {}
         for r in labelled:
             if r.outcome == Outcome.failure:
                 key = r.failure or "unspecified"
                 failures[key] = failures.get(key, 0) + 1
         demo = self._demo_traces(run_id)
-        w1 = equal_mass_w1(demo, [r.force_trace for r in rollouts]) if demo else None
-        n = len(labelled)
+        w1 = w1_equal_mass(demo, [r.force_trace for r in rollouts]) if demo else None
         return RunMetrics(
             run_id=run_id,
             n_rollouts=len(rollouts),
-            n_labelled=n,
-            n_success=n_success,
-            success_rate=n_success / n if n else None,
-            ci95=wilson_interval(n_success, n),
+            n_labelled=len(labelled),
+            n_success=sum(1 for r in labelled if r.outcome == Outcome.success),
+            success_rate=rate,
+            ci95=ci95,
             w1_n=w1,
             failures=failures,
         )

@@ -1,10 +1,9 @@
 """Evaluation: rollouts with automatic success detection, success rates with Wilson intervals,
 Wasserstein-1 force matching with equal-mass weights, ECDF and force-trace plots."""
 
+from farm_core.eval.metrics import equal_mass_samples, success_rate, w1_equal_mass, weighted_ecdf, wilson_interval
 from farm_core.eval.records import RolloutRecord, load_record, save_record
 from farm_core.eval.rollouts import EvalSummary, RolloutConfig, TaskEnv, run_rollout, run_rollouts, summarize
-from farm_core.eval.stats import success_rate, wilson_interval
-from farm_core.eval.wasserstein import equal_mass_samples, w1_equal_mass, weighted_ecdf
 
 __all__ = [
     "EvalSummary",

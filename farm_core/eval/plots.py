@@ -10,8 +10,8 @@ import numpy.typing as npt
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from farm_core.eval.metrics import equal_mass_samples, weighted_ecdf
 from farm_core.eval.records import RolloutRecord
-from farm_core.eval.wasserstein import equal_mass_samples, weighted_ecdf
 
 
 def _save(fig: Figure, path: str | Path) -> Path:

@@ -26,9 +26,8 @@ import numpy.typing as npt
 
 from farm_core.control.runner import ChunkPolicy
 from farm_core.errors import ConfigurationError, DataError, SafetyError
+from farm_core.eval.metrics import success_rate, w1_equal_mass
 from farm_core.eval.records import RolloutRecord, peak_force
-from farm_core.eval.stats import success_rate
-from farm_core.eval.wasserstein import w1_equal_mass
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +214,8 @@ def run_rollouts(
 
 @dataclass
 class EvalSummary:
-    """Success rate with its 95 % Wilson interval, W1 to the demonstrations (N; None without demos)."""
+    """Success rate (NaN for no rollouts) with its 95 % Wilson interval, W1 to the demonstrations (N; None
+    without demos or force samples): :mod:`farm_core.eval.metrics`."""
 
     n: int
     successes: int
@@ -246,14 +246,11 @@ def summarize(records: Sequence[RolloutRecord], demo_forces: Sequence[npt.ArrayL
         if not r.success:
             key = (r.failure or "unknown").split(":")[0]
             failures[key] = failures.get(key, 0) + 1
-    w1: float | None = None
-    traces = [r.force_n for r in records if r.force_n]
-    if demo_forces is not None and traces and any(len(np.asarray(d).reshape(-1)) for d in demo_forces):
-        w1 = w1_equal_mass(demo_forces, traces)
+    w1 = w1_equal_mass(demo_forces, [r.force_n for r in records]) if demo_forces is not None else None
     return EvalSummary(
         n=len(records),
         successes=sum(outcomes),
-        success_rate=rate,
+        success_rate=math.nan if rate is None else rate,  # a float column in the experiment's tables
         ci95=ci,
         w1_n=w1,
         failures=failures,

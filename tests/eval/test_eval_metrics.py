@@ -10,10 +10,9 @@ from PIL import Image
 from scipy.optimize import brentq
 
 from farm_core.errors import ConfigurationError, DataError
+from farm_core.eval.metrics import equal_mass_samples, success_rate, w1_equal_mass, weighted_ecdf, wilson_interval
 from farm_core.eval.plots import plot_force_ecdf, plot_force_trace
 from farm_core.eval.records import RolloutRecord, load_record, save_record
-from farm_core.eval.stats import success_rate, wilson_interval
-from farm_core.eval.wasserstein import equal_mass_samples, w1_equal_mass, weighted_ecdf
 
 
 @pytest.mark.parametrize(
@@ -54,6 +53,45 @@ def test_success_rate_and_bad_input() -> None:
     assert wilson_interval(0, 0) == (0.0, 1.0)
     with pytest.raises(ConfigurationError):
         wilson_interval(5, 3)
+
+
+def test_success_rate_edge_cases() -> None:
+    """n = 0: no rate and the uninformative interval; no / all successes: exact 0 / 1 bounds."""
+    assert success_rate([]) == (None, (0.0, 1.0))
+    for n in (1, 3, 20, 1000):
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(0, n)[1] < 1.0
+        assert wilson_interval(n, n)[1] == 1.0 and wilson_interval(n, n)[0] > 0.0
+    rate, ci = success_rate([True, True])
+    assert rate == 1.0 and ci[1] == 1.0
+    with pytest.raises(ConfigurationError):
+        wilson_interval(-1, 3)
+    with pytest.raises(ConfigurationError):
+        wilson_interval(1, 3, confidence=1.0)
+
+
+def test_w1_edge_cases() -> None:
+    """No force samples on a side: no W1 (None); empty trajectories carry no mass; NaN is refused."""
+    assert w1_equal_mass([], [[1.0]]) is None
+    assert w1_equal_mass([[1.0]], []) is None
+    assert w1_equal_mass([[], []], [[1.0]]) is None
+    assert w1_equal_mass([[1.0]], [[], []]) is None
+    assert w1_equal_mass([[0.0], []], [[], [2.0]]) == pytest.approx(2.0)
+    with pytest.raises(DataError):
+        w1_equal_mass([[0.0, np.inf]], [[1.0]])
+    with pytest.raises(DataError):
+        w1_equal_mass([[0.0]], [[np.nan]])
+
+
+def test_w1_unequal_sample_sizes() -> None:
+    # demos: one long trace at 0 N, one short trace at -2 N -> half the mass at each value
+    demos = [[0.0, 0.0, 0.0], [-2.0]]
+    assert w1_equal_mass(demos, [[0.0]]) == pytest.approx(1.0)  # pooled uniform weights would give 0.5
+    assert w1_equal_mass(demos, [[-1.0]]) == pytest.approx(1.0)
+    assert w1_equal_mass(demos, demos) == pytest.approx(0.0)
+    # 1 demo against 3 rollouts of lengths 1, 2 and 5: masses 1/3 at each trajectory's level
+    rollouts = [[1.0], [2.0, 2.0], [3.0] * 5]
+    assert w1_equal_mass([[2.0] * 7], rollouts) == pytest.approx((1.0 + 0.0 + 1.0) / 3)
+    assert w1_equal_mass(rollouts, [[2.0] * 7]) == pytest.approx((1.0 + 0.0 + 1.0) / 3)  # symmetric
 
 
 def test_equal_mass_weights() -> None:
