@@ -86,16 +86,6 @@ def _as_stats_input(spec: FeatureSpec, values: npt.NDArray[Any]) -> npt.NDArray[
     return values.astype(np.float64)
 
 
-def compute_stats(features: Mapping[str, FeatureSpec], data: Mapping[str, npt.NDArray[Any]]) -> dict[str, Stats]:
-    """Per-feature statistics: vectors per component, images per channel in [0, 1] units."""
-    out: dict[str, Stats] = {}
-    for name, spec in features.items():
-        rs = _RunningStats(int(spec.shape[-1]))
-        rs.update(_as_stats_input(spec, np.asarray(data[name])))
-        out[name] = rs.result()
-    return out
-
-
 def _check_episode(features: Mapping[str, FeatureSpec], episode: Mapping[str, npt.NDArray[Any]]) -> int:
     missing = [n for n in features if n not in episode]
     if missing:

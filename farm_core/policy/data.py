@@ -11,7 +11,6 @@ pose and the force) so the whole path - store, windows, training, checkpoints - 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -131,20 +130,6 @@ def write_synthetic_dataset(
         overwrite=overwrite,
     )
     return Path(path)
-
-
-def stats_from_arrays(features: Mapping[str, FeatureSpec], data: Mapping[str, npt.NDArray[Any]]) -> dict[str, Stats]:
-    """Per-feature statistics like the dataset store computes them (images per channel in [0, 1])."""
-    out: dict[str, Stats] = {}
-    for name, spec in features.items():
-        arr = np.asarray(data[name], dtype=np.float64)
-        if spec.kind == "image":
-            arr = arr / 255.0
-        flat = arr.reshape(-1, arr.shape[-1])
-        out[name] = Stats(
-            min=flat.min(0).tolist(), max=flat.max(0).tolist(), mean=flat.mean(0).tolist(), std=flat.std(0).tolist()
-        )
-    return out
 
 
 class TensorWindowDataset:
