@@ -72,7 +72,7 @@ ImageU8 = npt.NDArray[np.uint8]
 ForceSource = Literal["gt", "feats"]
 WidthSource = Literal["aruco", "gripper"]
 
-#: the tactile sensor's frame rate, the dataset clock (DESIGN.md section 1)
+#: the tactile sensor's frame rate, the dataset clock (docs/design.md, "Time and rates")
 TACTILE_RATE_HZ = 25.0
 #: the recorder's JPEG qualities (``farm_core.recording.recorder.RecorderConfig`` defaults)
 CAMERA_JPEG_QUALITY = 90

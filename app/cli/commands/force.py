@@ -7,7 +7,7 @@
   (``sim.tactile.dataset``), train the FEATS network on them, write ``sim_feats.safetensors`` + JSON config,
   and report held-out errors. ``--init`` continues from given weights (the JSON keeps the chain);
   ``--channel-weights SX SY NZ`` and ``--total-weight`` weigh the loss's channels and totals. The shipped
-  ``farm_core/force/weights/sim_feats.*`` and the commands that made them are in the README.
+  ``farm_core/force/weights/sim_feats.*`` and the commands that made them are in docs/force-estimator.md.
 * ``farm force evaluate [--weights PATH --samples N --seed S --look randomised|nominal] --json``: held-out
   errors of weights on fresh simulated pairs, with the floor of the normal-force error that the generator's
   unseen stiffness and light gain set (:mod:`sim.tactile.force_floor`).
