@@ -32,7 +32,7 @@ import psutil
 from app.cli.output import progress
 
 #: what each client reads, in turn
-PATHS = ("/api/v1/rig", "/api/v1/episodes", "/api/v1/sessions", "/api/v1/training-jobs")
+PATHS = ("/api/v1/rig", "/api/v1/episodes", "/api/v1/sessions", "/api/v1/jobs?kind=train")
 #: the dashboard polls the rig status this often (frontend/src/App.tsx)
 DASHBOARD_POLL_MS = 500.0
 RIG_TOML = """

@@ -222,10 +222,10 @@ class FarmClient:
         self, dataset_id: int, variant: str | None = None, preset: str = "smoke", steps: int | None = None
     ) -> JobOut:
         body = {"dataset_id": dataset_id, "variant": variant, "preset": preset, "steps": steps}
-        return self._one(JobOut, "POST", "/training-jobs", json=body)
+        return self._one(JobOut, "POST", "/jobs", json=body)
 
     def training_jobs(self) -> list[JobOut]:
-        return self._many(JobOut, "/training-jobs")
+        return self._many(JobOut, "/jobs", kind="train")
 
     def job(self, job_id: int) -> JobOut:
         return self._one(JobOut, "GET", f"/jobs/{job_id}")

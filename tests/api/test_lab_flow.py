@@ -96,10 +96,10 @@ def test_the_whole_lab_flow(live_server: LiveServer, api: httpx.Client, artifact
     report["dataset"] = ds
 
     # smoke training in a worker process, progress over server-sent events
-    r = api.post("/api/v1/training-jobs", json={"dataset_id": ds["id"], "preset": "smoke", "steps": TRAIN_STEPS})
+    r = api.post("/api/v1/jobs", json={"dataset_id": ds["id"], "preset": "smoke", "steps": TRAIN_STEPS})
     assert r.status_code == 202, r.text
     job = r.json()
-    events = _events(api, f"/api/v1/training-jobs/{job['id']}/events")
+    events = _events(api, f"/api/v1/jobs/{job['id']}/events")
     kinds = {k for k, _ in events}
     assert {"progress", "end"} <= kinds
     end = json.loads(events[-1][1])

@@ -103,7 +103,7 @@ def test_training_another_variant_than_the_dataset_is_refused_before_a_job(
         s.flush()
         ds_id = ds.id
     jobs = _count(live_server, Job)
-    r = api.post("/api/v1/training-jobs", json={"dataset_id": ds_id, "variant": "vision-only", "preset": "smoke"})
+    r = api.post("/api/v1/jobs", json={"dataset_id": ds_id, "variant": "vision-only", "preset": "smoke"})
     assert r.status_code == 422 and "'farm' dataset" in r.json()["detail"]
     assert _count(live_server, Job) == jobs
     assert not (live_server.settings.data_dir / "jobs" / str(jobs + 1)).exists()

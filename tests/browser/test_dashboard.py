@@ -207,7 +207,7 @@ def test_train_a_smoke_policy_and_see_progress(page: Page, shots: Path) -> None:
     page.get_by_test_id("train-steps").fill("30")
     page.get_by_test_id("train-start").click()
     page.wait_for_timeout(1000)
-    _expect_ok(page, "POST /api/v1/training-jobs")
+    _expect_ok(page, "POST /api/v1/jobs")
     jobs = page.get_by_test_id("jobs-table")
     expect(jobs).to_contain_text(re.compile("running|succeeded|failed"), timeout=120_000)
     expect(page.locator("[data-testid^=job-progress-]").first).to_be_visible()

@@ -1,4 +1,5 @@
-"""Jobs: training jobs (create/list/get/cancel) and every job's progress and logs as server-sent events.
+"""Jobs under ``/jobs``: training jobs (and dataset builds, which ``POST /datasets`` starts) listed, read and
+cancelled, and every job's progress and logs as server-sent events.
 
 Event stream (``text/event-stream``): ``log`` (one log line), ``progress`` (JSON: status, progress in
 [0, 1], latest metrics), and a final ``end`` (JSON: the job) after which the stream closes.
@@ -18,7 +19,6 @@ from sse_starlette import EventSourceResponse
 from app.api.deps import IdPath, LabDep, TokenDep
 from app.api.errors import error_responses
 from app.api.schemas import JobLog, JobOut, TrainingIn
-from app.db.models import JobKind
 
 router = APIRouter(tags=["jobs"], responses=error_responses(401))
 
@@ -32,46 +32,20 @@ POLL_S = 0.2
 
 
 @router.post(
-    "/training-jobs",
+    "/jobs",
     response_model=JobOut,
     status_code=202,
     summary="train a policy on a ready dataset (a worker process runs `farm train`)",
     responses=error_responses(404, 409, 422),
 )
 def create_training_job(body: TrainingIn, lab: LabDep, token: TokenDep) -> JobOut:
+    """Dataset builds are jobs too, started by ``POST /datasets``; this starts a training job."""
     return JobOut.model_validate(
         lab.create_training_job(token.name, body.dataset_id, body.variant, body.preset, body.steps)
     )
 
 
-@router.get("/training-jobs", response_model=list[JobOut])
-def list_training_jobs(lab: LabDep, token: TokenDep, limit: Limit = 100, offset: Offset = 0) -> list[JobOut]:
-    return [JobOut.model_validate(j) for j in lab.list_jobs(JobKind.train, limit, offset)]
-
-
-@router.get("/training-jobs/{job_id}", response_model=JobOut, responses=error_responses(404))
-def get_training_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
-    return JobOut.model_validate(lab.get_job(job_id, JobKind.train))
-
-
-@router.post("/training-jobs/{job_id}/cancel", response_model=JobOut, responses=error_responses(404, 409))
-def cancel_training_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
-    """Stop the worker (SIGTERM, then SIGKILL); checkpoints written so far stay registered."""
-    return JobOut.model_validate(lab.cancel_job(token.name, job_id, JobKind.train))
-
-
-@router.get("/training-jobs/{job_id}/events", responses={**SSE_DOC, **error_responses(404)})
-async def training_job_events(job_id: IdPath, request: Request, lab: LabDep, token: TokenDep) -> EventSourceResponse:
-    await run_in_threadpool(lab.get_job, job_id, JobKind.train)
-    return EventSourceResponse(job_stream(request, lab, job_id), ping=15)
-
-
-@router.get("/training-jobs/{job_id}/log", response_model=JobLog, responses=error_responses(404))
-def training_job_log(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobLog:
-    return job_log(lab, job_id, JobKind.train)
-
-
-@router.get("/jobs", response_model=list[JobOut], summary="every job (training and dataset builds)")
+@router.get("/jobs", response_model=list[JobOut], summary="jobs, newest first (training and dataset builds)")
 def list_jobs(lab: LabDep, token: TokenDep, kind: KindQ = None, limit: Limit = 100, offset: Offset = 0) -> list[JobOut]:
     return [JobOut.model_validate(j) for j in lab.list_jobs(kind, limit, offset)]
 
@@ -83,6 +57,7 @@ def get_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobOut, responses=error_responses(404, 409))
 def cancel_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
+    """Stop the worker (SIGTERM, then SIGKILL); checkpoints a training job wrote so far stay registered."""
     return JobOut.model_validate(lab.cancel_job(token.name, job_id))
 
 
@@ -94,11 +69,11 @@ async def job_events(job_id: IdPath, request: Request, lab: LabDep, token: Token
 
 @router.get("/jobs/{job_id}/log", response_model=JobLog, responses=error_responses(404))
 def get_job_log(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobLog:
-    return job_log(lab, job_id, None)
+    return job_log(lab, job_id)
 
 
-def job_log(lab: LabDep, job_id: IdPath, kind: str | None) -> JobLog:
-    job = lab.get_job(job_id, kind)
+def job_log(lab: LabDep, job_id: IdPath) -> JobLog:
+    job = lab.get_job(job_id)
     live = lab.jobs.live(job_id)
     lines = [s for _, s in live.lines_after(0)] if live is not None else job.log.splitlines()
     return JobLog(job_id=job_id, lines=lines)

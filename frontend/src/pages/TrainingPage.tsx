@@ -5,7 +5,7 @@ import { useAction, usePoll } from "../hooks";
 
 // Training: start jobs, watch progress, the loss curve and logs, cancel.
 export function TrainingPage() {
-  const jobs = usePoll(() => call<Job[]>(api.GET("/api/v1/training-jobs")), 2_000);
+  const jobs = usePoll(() => call<Job[]>(api.GET("/api/v1/jobs", { params: { query: { kind: "train" } } })), 2_000);
   const datasets = usePoll(() => call<Dataset[]>(api.GET("/api/v1/datasets")), 5_000);
   const [datasetId, setDatasetId] = useState<number | null>(null);
   const [preset, setPreset] = useState<"smoke" | "paper">("smoke");
@@ -32,7 +32,7 @@ export function TrainingPage() {
           onClick={() =>
             act.run(async () => {
               if (datasetId === null) throw new Error("choose a ready dataset");
-              const job = await call(api.POST("/api/v1/training-jobs", { body: { dataset_id: datasetId, preset, steps: steps ? Number(steps) : null } }));
+              const job = await call(api.POST("/api/v1/jobs", { body: { dataset_id: datasetId, preset, steps: steps ? Number(steps) : null } }));
               setSelected(job.id);
               await jobs.reload();
             })
@@ -55,7 +55,7 @@ export function TrainingPage() {
               <td>{typeof j.metrics.loss === "number" ? j.metrics.loss.toExponential(2) : "-"}</td>
               <td>
                 {(j.status === "queued" || j.status === "running") && (
-                  <button data-testid={`job-cancel-${j.id}`} onClick={(e) => { e.stopPropagation(); void act.run(() => call(api.POST("/api/v1/training-jobs/{job_id}/cancel", { params: { path: { job_id: j.id } } }))); }}>
+                  <button data-testid={`job-cancel-${j.id}`} onClick={(e) => { e.stopPropagation(); void act.run(() => call(api.POST("/api/v1/jobs/{job_id}/cancel", { params: { path: { job_id: j.id } } }))); }}>
                     Cancel
                   </button>
                 )}
@@ -88,10 +88,10 @@ function JobDetail({ job }: { job: Job }) {
     setLines([]);
     setLoss(new Map());
     setError(null);
-    call(api.GET("/api/v1/training-jobs/{job_id}/log", { params: { path: { job_id: jobId } } }))
+    call(api.GET("/api/v1/jobs/{job_id}/log", { params: { path: { job_id: jobId } } }))
       .then((log) => setLines(log.lines))
       .catch((e: unknown) => setError(e instanceof Error ? e.message : String(e)));
-    return subscribe(`/api/v1/training-jobs/${jobId}/events`, (event, data) => {
+    return subscribe(`/api/v1/jobs/${jobId}/events`, (event, data) => {
       if (event === "log") setLines((prev) => [...prev.slice(-2000), data]);
       else if (event === "progress") {
         try {
