@@ -35,7 +35,7 @@ class Settings(BaseSettings):
         default="auto",
         pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$",
         description="torch device of the FEATS force estimator (auto: CUDA when present, else cpu; cuda; "
-        "cuda:N); farm_core reads the same variable (farm_core.force.estimator.feats_device)",
+        "cuda:N); passed to farm_core explicitly (farm_core.force.estimator.feats_device)",
     )
     rig: str = Field(default="sim", description="'sim' for the simulated rig, or a path to a rig TOML file")
     redis_url: str | None = Field(default=None, description="optional Redis for cross-process event fan-out")
@@ -67,6 +67,16 @@ class Settings(BaseSettings):
         if url.startswith(prefix + "/"):
             Path(url[len(prefix) :]).parent.mkdir(parents=True, exist_ok=True)
         return url
+
+    def worker_env(self) -> dict[str, str]:
+        """The ``FARM_*`` variables a job worker (``python -m app.cli.main ...``) is started with, so that it
+        sees these settings (command-line overrides of ``farm serve`` included); the server's own
+        environment is never written."""
+        return {
+            "FARM_DATA_DIR": str(self.resolved_data_dir()),
+            "FARM_DATABASE_URL": self.resolved_database_url(),
+            "FARM_FEATS_DEVICE": self.feats_device,
+        }
 
 
 @lru_cache(maxsize=1)

@@ -77,7 +77,12 @@ def build_lab(settings: Settings, adapters: RuntimeAdapters | None = None, migra
         return build_rig(rig_config(settings.rig))
 
     runtime = LabRuntime(rig_factory, adapters)
-    jobs = JobManager(db, max_concurrent=settings.max_concurrent_jobs, cancel_grace_s=settings.job_cancel_grace_s)
+    jobs = JobManager(
+        db,
+        max_concurrent=settings.max_concurrent_jobs,
+        cancel_grace_s=settings.job_cancel_grace_s,
+        worker_env=settings.worker_env(),
+    )
     return Lab(settings, db, runtime, jobs)
 
 

@@ -16,6 +16,7 @@ def attach(runtime: RuntimeView, settings: Any) -> LiveView:
             host=str(settings.host),
             port=int(settings.viser_port),
             resend_unchanged=bool(settings.live_resend_unchanged),
+            feats_device=str(settings.feats_device),
         ),
     )
 

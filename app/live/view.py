@@ -148,6 +148,9 @@ class LiveViewConfig:
     use_feats: bool = True
     #: CPU threads of the view's FEATS estimator (None: farm_core.force.estimator.default_threads())
     feats_threads: int | None = None
+    #: torch device of the view's FEATS estimator (``Settings.feats_device``; None: farm_core's default,
+    #: see farm_core.force.estimator.feats_device)
+    feats_device: str | None = None
     #: tactile frames estimated at once (each worker takes the newest frame when it is free; the estimator
     #: runs as many at once as it was built for, see default_parallel_frames); 1 by default: on the 2-core
     #: machine two workers took the simulation's core without delivering more force images (bench stream)
@@ -672,7 +675,9 @@ class LiveView:
                     from farm_core.force.pipeline import TactileForcePipeline
 
                     # the recorder's estimator too: built (and warmed up) once per process
-                    pipe = TactileForcePipeline(shared_estimator(w, threads=self.config.feats_threads))
+                    pipe = TactileForcePipeline(
+                        shared_estimator(w, threads=self.config.feats_threads, device=self.config.feats_device)
+                    )
                 except Exception as err:  # a broken estimator must not stop the view
                     log.warning("live view shows ground-truth force: FEATS failed to load from %s: %s", w, err)
                     failed_mtime = mtime
@@ -723,7 +728,12 @@ class LiveView:
         from farm_core.force.pipeline import TactileForcePipeline
 
         try:
-            est = shared_estimator(self._weights, threads=self.config.feats_threads, marker_reference=reference)
+            est = shared_estimator(
+                self._weights,
+                threads=self.config.feats_threads,
+                marker_reference=reference,
+                device=self.config.feats_device,
+            )
             return TactileForcePipeline(est)
         except Exception as err:  # the shipped pattern's shear beats no force at all
             log.warning("live view: FEATS with the sensor's marker reference failed (%s): shipped one used", err)

@@ -26,7 +26,7 @@ import subprocess
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -186,8 +186,11 @@ class JobManager:
         max_concurrent: int = 1,
         cancel_grace_s: float = 5.0,
         flush_interval_s: float = 0.5,
+        worker_env: Mapping[str, str] | None = None,
     ) -> None:
         self.db = db
+        #: variables set in every worker's environment on top of the server's (the settings it must see)
+        self.worker_env = dict(worker_env or {})
         self.max_concurrent = max_concurrent
         self.cancel_grace_s = cancel_grace_s
         self.flush_interval_s = flush_interval_s
@@ -308,7 +311,7 @@ class JobManager:
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         log_file: IO[str] | None = (out_dir / "job.log").open("a", encoding="utf-8") if out_dir else None
-        env = dict(os.environ)
+        env = {**os.environ, **self.worker_env}
         env[JOB_ENV] = str(live.job_id)
         env["PYTHONUNBUFFERED"] = "1"
         try:

@@ -80,6 +80,33 @@ def test_a_job_runs_in_a_worker_process_and_streams_progress(database: Database,
     assert (tmp_path / "out" / "job.log").read_text().count('"loss"') == 6
 
 
+def test_workers_see_the_settings_without_the_server_environment_changing(
+    database: Database, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``Settings.worker_env`` reaches the worker (``farm serve --data-dir`` included); ``os.environ`` is
+    left as it was."""
+    from app.config import Settings
+
+    for name in ("FARM_DATA_DIR", "FARM_DATABASE_URL", "FARM_FEATS_DEVICE"):
+        monkeypatch.delenv(name, raising=False)
+    before = dict(os.environ)
+    settings = Settings(data_dir=tmp_path / "data", database_url=f"sqlite:///{tmp_path}/lab.db", feats_device="CPU")
+    assert settings.worker_env() == {
+        "FARM_DATA_DIR": str((tmp_path / "data").resolve()),
+        "FARM_DATABASE_URL": f"sqlite:///{tmp_path}/lab.db",
+        "FARM_FEATS_DEVICE": "cpu",
+    }
+    mgr = JobManager(database, worker_env=settings.worker_env())
+    code = "import json, os; print(json.dumps({k: os.environ.get(k) for k in ('FARM_DATA_DIR', 'FARM_FEATS_DEVICE')}))"
+    live = mgr.submit(_job(database, tmp_path, [sys.executable, "-c", code]))
+    assert live.done.wait(30)
+    with database.session() as s:
+        job = s.get(Job, live.job_id)
+        assert job is not None and job.status == JobStatus.succeeded, job.error
+        assert job.result == {"FARM_DATA_DIR": str((tmp_path / "data").resolve()), "FARM_FEATS_DEVICE": "cpu"}
+    assert dict(os.environ) == before
+
+
 def test_a_failing_worker_marks_the_job_failed_with_its_stderr(database: Database, tmp_path: Path) -> None:
     mgr = JobManager(database)
     argv = [sys.executable, "-c", "import sys; sys.stderr.write('dataset is corrupted\\n'); sys.exit(3)"]

@@ -6,7 +6,6 @@ Prints a login URL with a one-time token (``http://HOST:PORT/?token=...``) on st
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from datetime import timedelta
 from typing import Any
@@ -46,11 +45,7 @@ def _serve(args: argparse.Namespace) -> int:
     from farm_core.force.estimator import feats_device
 
     feats_device(settings.feats_device)  # CUDA that torch does not see stops here, not at every recording
-    # the job workers run `python -m app.cli.main ...`; make them see the same settings
-    os.environ["FARM_DATA_DIR"] = str(settings.resolved_data_dir())
-    os.environ["FARM_DATABASE_URL"] = settings.resolved_database_url()
-    os.environ["FARM_FEATS_DEVICE"] = settings.feats_device  # farm_core's estimators read it (and the workers')
-    lab = build_lab(settings)
+    lab = build_lab(settings)  # its job workers get these settings in their environment (Settings.worker_env)
     if not args.no_login_token:
         from app.db.base import utcnow
         from app.db.models import TokenKind
