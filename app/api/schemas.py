@@ -7,9 +7,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-TaskName = Literal["plant", "grape", "screw"]
+from sim.tasks.registry import ExpertPolicy, TaskName
+
 VariantName = Literal["farm", "force-aware", "tactile-aware", "vision-only"]
-PolicyName = Literal["checkpoint", "expert", "expert-binary"]
+PolicyName = Literal["checkpoint", ExpertPolicy]
 OutcomeName = Literal["success", "failure"]
 Name = Field(min_length=1, max_length=256)
 #: a database id (positive, fits every backend's INTEGER)

@@ -57,15 +57,11 @@ from app.services.rig_adapters import preload_policy_stack, preload_sensor_estim
 from farm_core.datasets.schema import check_variant
 from farm_core.errors import DataError
 from farm_core.eval.metrics import success_rate, w1_equal_mass
+from sim.tasks.registry import EXPERT_POLICIES, TASKS
 
 log = logging.getLogger(__name__)
 
-TASKS = {
-    "plant": "insert a plastic plant into a pot of soil (high grip force against the soil)",
-    "grape": "pick a grape off a toothpick without crushing it",
-    "screw": "tighten a screw with an Allen key until it is noticeably tight",
-}
-POLICIES = ("checkpoint", "expert", "expert-binary")
+POLICIES = ("checkpoint", *EXPERT_POLICIES)
 
 
 @dataclass(frozen=True)
@@ -103,9 +99,9 @@ class Lab:
     def startup(self) -> None:
         """Seed tasks, repair what a crash left behind, then connect the rig."""
         with self.db.session() as s:
-            for name, desc in TASKS.items():
-                if s.scalar(select(Task).where(Task.name == name)) is None:
-                    s.add(Task(name=name, description=desc))
+            for task_name, entry in TASKS.items():
+                if s.scalar(select(Task).where(Task.name == task_name)) is None:
+                    s.add(Task(name=task_name, description=entry.description))
             name = "sim" if self.settings.rig == "sim" else Path(self.settings.rig).stem
             if s.scalar(select(Rig).where(Rig.name == name)) is None:
                 kind = "sim" if self.settings.rig == "sim" else "hardware"

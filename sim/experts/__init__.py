@@ -1,26 +1,11 @@
-"""Scripted experts for the simulated FARM tasks (see :mod:`sim.experts.base`)."""
+"""Scripted experts for the simulated FARM tasks (see :mod:`sim.experts.base`); each task's expert is
+registered with it in :mod:`sim.tasks.registry`."""
 
 from __future__ import annotations
 
-from typing import Any
+from sim.tasks.registry import EXPERT_POLICIES, make_expert
 
-from farm_core.errors import ConfigurationError
+#: the policy names of the scripted experts (``farm sim run --policy``, the lab's deployment runs)
+POLICIES = EXPERT_POLICIES
 
-POLICIES: tuple[str, ...] = ("expert", "expert-binary")
-
-
-def make_expert(task: str, binary: bool = False) -> Any:
-    """The scripted :class:`~sim.experts.base.Expert` for ``task`` (``binary``: the vision-only gripper)."""
-    if task == "grape":
-        from sim.experts.grape import GrapeExpert
-
-        return GrapeExpert(binary=binary)
-    if task == "plant":
-        from sim.experts.plant import PlantExpert
-
-        return PlantExpert(binary=binary)
-    if task == "screw":
-        from sim.experts.screw import ScrewExpert
-
-        return ScrewExpert(binary=binary)
-    raise ConfigurationError(f"no scripted expert for task '{task}' (tasks: grape, plant, screw)")
+__all__ = ["POLICIES", "make_expert"]

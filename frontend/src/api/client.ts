@@ -13,6 +13,9 @@ export type Run = Schemas["RunOut"];
 export type Rollout = Schemas["RolloutOut"];
 export type RunMetrics = Schemas["RunMetricsOut"];
 export type Task = Schemas["TaskOut"];
+// the simulated tasks' names (the backend's sim.tasks.registry) and the policies a run can deploy
+export type TaskName = Schemas["SessionIn"]["task"];
+export type PolicyName = NonNullable<Schemas["RunIn"]["policy"]>;
 
 const TOKEN_KEY = "farm_token";
 

@@ -1,5 +1,5 @@
 import { useState } from "react";
-import { api, call, type Checkpoint, type Rollout, type Run } from "../api/client";
+import { api, call, type Checkpoint, type PolicyName, type Rollout, type Run, type Task, type TaskName } from "../api/client";
 import { ecdf, LineChart } from "../components/LineChart";
 import { useAction, usePoll } from "../hooks";
 
@@ -8,9 +8,10 @@ import { useAction, usePoll } from "../hooks";
 export function DeployPage() {
   const runs = usePoll(() => call<Run[]>(api.GET("/api/v1/deployment-runs")), 2_000);
   const checkpoints = usePoll(() => call<Checkpoint[]>(api.GET("/api/v1/checkpoints")), 5_000);
+  const tasks = usePoll(() => call<Task[]>(api.GET("/api/v1/tasks")), 60_000);
   const [name, setName] = useState("run");
-  const [task, setTask] = useState<"plant" | "grape" | "screw">("grape");
-  const [policy, setPolicy] = useState<"checkpoint" | "expert" | "expert-binary">("checkpoint");
+  const [task, setTask] = useState<TaskName>("grape");
+  const [policy, setPolicy] = useState<PolicyName>("checkpoint");
   const [checkpointId, setCheckpointId] = useState<number | null>(null);
   const [n, setN] = useState(2);
   const [selected, setSelected] = useState<number | null>(null);
@@ -22,7 +23,11 @@ export function DeployPage() {
       <div className="row">
         <input data-testid="run-name" value={name} onChange={(e) => setName(e.target.value)} />
         <select data-testid="run-task" value={task} onChange={(e) => setTask(e.target.value as typeof task)}>
-          <option>grape</option><option>plant</option><option>screw</option>
+          {(tasks.value ?? []).map((t) => (
+            <option key={t.id} value={t.name}>
+              {t.name}
+            </option>
+          ))}
         </select>
         <select data-testid="run-policy" value={policy} onChange={(e) => setPolicy(e.target.value as typeof policy)}>
           <option value="checkpoint">checkpoint</option><option value="expert">scripted expert</option><option value="expert-binary">expert (binary gripper)</option>

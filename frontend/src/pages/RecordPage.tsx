@@ -1,5 +1,5 @@
 import { useEffect, useState } from "react";
-import { api, call, type Episode, type RigStatus, type Session, type Task } from "../api/client";
+import { api, call, type Episode, type RigStatus, type Session, type Task, type TaskName } from "../api/client";
 import { useAction, usePoll } from "../hooks";
 
 // One stream of the recorder's live statistics (RigStatus.live_stats: {stream: {count, rate_hz, overflow}}).
@@ -32,7 +32,7 @@ export function RecordPage({
   const sessions = usePoll(() => call<Session[]>(api.GET("/api/v1/sessions")), 5_000);
   const [sessionId, setSessionId] = useState<number | null>(null);
   const [newName, setNewName] = useState("session");
-  const [newTask, setNewTask] = useState<"plant" | "grape" | "screw">("grape");
+  const [newTask, setNewTask] = useState<TaskName>("grape");
   const [operator, setOperator] = useState("expert");
   const [last, setLast] = useState<Episode | null>(null);
   const act = useAction();
