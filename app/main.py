@@ -10,7 +10,6 @@ handle may have ``close()``): it subscribes to runtime events and reads the rig'
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -45,14 +44,11 @@ LANDING = """<!doctype html><html><head><meta charset="utf-8"><title>FARM Lab</t
 The dashboard is not built (run <code>make frontend</code>).</p></body></html>"""
 
 
-def default_live_view_hook() -> LiveViewHook | None:
-    """``app.live.attach`` when the live view package provides it."""
-    try:
-        module = importlib.import_module("app.live")
-    except ModuleNotFoundError:
-        return None
-    hook = getattr(module, "attach", None)
-    return hook if callable(hook) else None
+def default_live_view_hook() -> LiveViewHook:
+    """The live view (:func:`app.live.attach`), imported when the server shows it (viser is heavy)."""
+    from app.live import attach
+
+    return attach
 
 
 def rig_config(spec: str) -> RigConfig:

@@ -27,7 +27,6 @@ starts the world's real-time thread and disconnecting the last one stops it.
 
 from __future__ import annotations
 
-import importlib
 import logging
 from dataclasses import replace
 from typing import Any
@@ -80,18 +79,11 @@ class SimRigSettings(BaseModel):
 
 
 def default_tactile_renderer() -> TactileRenderer | None:
-    """``sim.tactile.render.default_renderer()`` if that module exists, else None (frames without image)."""
-    try:
-        module = importlib.import_module("sim.tactile.render")
-    except ModuleNotFoundError as err:
-        if err.name in ("sim.tactile", "sim.tactile.render"):
-            return None
-        raise
-    factory = getattr(module, "default_renderer", None)
-    if factory is None:
-        return None
-    renderer: TactileRenderer = factory()
-    return renderer
+    """The simulated GelSight Mini renderer (:func:`sim.tactile.render.default_renderer`). Typed optional
+    for the callers, which treat a rig without one as producing frames without an image."""
+    from sim.tactile.render import default_renderer
+
+    return default_renderer()
 
 
 def parse_sim_settings(settings: dict[str, Any], name: str = "sim") -> SimRigSettings:

@@ -18,6 +18,7 @@ from typing import Any
 from app.cli.output import progress
 from farm_core.recording import Recorder, RecorderConfig, read_episode
 from farm_core.rig import RigConfig, build_rig
+from sim.recording import derived_streams
 
 TARGET_SAVE_MS = 500.0
 
@@ -31,8 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from app.cli.commands.record import derived_streams
-
     rig = build_rig(RigConfig(name="sim", kind="sim", sim={"realtime": True}))
     world = rig.extras["world"]
     missing: list[str] = []

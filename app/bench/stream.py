@@ -51,7 +51,12 @@ from app.cli.arguments import non_negative_float
 from app.cli.output import progress
 from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
 from farm_core.errors import CommunicationError, DeviceError
+from farm_core.eval.episode import EpisodeHook, EpisodeLoop
 from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
+from sim.recording import derived_streams, disconnect_sensors, sim_recording_rig
+from sim.rig import parse_sim_settings
+from sim.tasks.env import EnvConfig, TaskEnv
+from sim.tasks.registry import task_entry
 
 log = logging.getLogger(__name__)
 
@@ -283,14 +288,10 @@ class ExpertDemo:
         seed: int = 0,
         max_lag_s: float = DEMO_MAX_LAG_S,
     ) -> None:
-        from app.cli.commands.record import find_task_and_expert, sim_recording_rig
-        from sim.rig import parse_sim_settings
-        from sim.tasks.env import EnvConfig, TaskEnv
-
-        task_cls, expert_cls = find_task_and_expert(task)
-        self.env = TaskEnv(task_cls(), EnvConfig(render_images=False, tactile_grid=False))
+        entry = task_entry(task)
+        self.env = TaskEnv(entry.make_task(), EnvConfig(render_images=False, tactile_grid=False))
         settings = parse_sim_settings({"camera_width": camera_width, "camera_height": camera_height})
-        self.expert = expert_cls()
+        self.expert = entry.make_expert()
         self.seed = seed
         self.max_lag_s = max_lag_s
         self.episodes = 0
@@ -347,39 +348,44 @@ class ExpertDemo:
             log.exception("the simulated demonstration stopped")
 
     def _demonstrate(self) -> None:
-        env, world = self.env, self.env.world
-        max_lag_ns = round(self.max_lag_s * 1e9)
-        sim0, wall0 = self._anchor(world.now_ns())
+        loop = EpisodeLoop(self.env, self.expert, [_RealTimePacing(self)], stop=self._stop)
         while not self._stop.is_set():
-            obs, info = env.reset(seed=self.seed + self.episodes)
-            self.expert.reset(env, obs)
-            done = False
-            while not done and not self._stop.is_set():
-                obs, _r, terminated, truncated, info = env.step(self.expert.act(obs, info))
-                done = bool(terminated or truncated)
-                ahead_ns = (world.now_ns() - sim0) - (time.monotonic_ns() - wall0)
-                if ahead_ns > 0:
-                    self._stop.wait(ahead_ns / 1e9)
-                elif ahead_ns < -max_lag_ns:  # cannot keep up: carry on from here
-                    self.behind_s += -ahead_ns / 1e9
-                    sim0, wall0 = self._anchor(world.now_ns())
+            loop.start(self.seed + self.episodes)
+            loop.run()
             self.episodes += 1
 
     def close(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
-        for dev in (self.rig.camera, self.rig.tactile, self.rig.pose):
-            if dev is not None:
-                dev.disconnect()
+        disconnect_sensors(self.rig)
         self.env.close()
+
+
+class _RealTimePacing(EpisodeHook):
+    """Holds the demonstration to real time after every step (see :class:`ExpertDemo`): one schedule
+    across episodes, restarted from the present when the simulation falls too far behind."""
+
+    def __init__(self, demo: ExpertDemo) -> None:
+        self.demo = demo
+        self.world = demo.env.world
+        self.max_lag_ns = round(demo.max_lag_s * 1e9)
+        self.sim0, self.wall0 = demo._anchor(self.world.now_ns())
+
+    def after_step(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        demo, world = self.demo, self.world
+        ahead_ns = (world.now_ns() - self.sim0) - (time.monotonic_ns() - self.wall0)
+        if ahead_ns > 0:
+            demo._stop.wait(ahead_ns / 1e9)
+        elif ahead_ns < -self.max_lag_ns:  # cannot keep up: carry on from here
+            demo.behind_s += -ahead_ns / 1e9
+            self.sim0, self.wall0 = demo._anchor(world.now_ns())
 
 
 class _BenchRecording:
     """The demonstration recorded while it streams, as the lab does (thread mode, the derived streams on)."""
 
     def __init__(self, rig: Any, task: str) -> None:
-        from app.cli.commands.record import derived_streams
         from farm_core.recording import Recorder, RecorderConfig
 
         self.missing: list[str] = []

@@ -3,22 +3,21 @@ operator ``expert`` and for expert rollouts, ``farm_core.eval`` for rollout reco
 
 * A person's episode (any operator but ``expert``) records the runtime's own rig with the threaded
   :class:`~farm_core.recording.Recorder` while the person moves the gripper.
-* An ``expert`` episode (simulation only) does what ``farm record --operator expert`` does: the task's
-  world carries the hand-held recording rig, the recorder is pumped after every physics step, and the
-  scripted expert drives it until the task ends; FEATS force and the ArUco width are derived while
-  recording. The e-stop turns that world's gripper torque off and ends the expert at once.
-* A rollout of ``expert``/``expert-binary`` runs the scripted expert in a fresh task world; a rollout of a
-  checkpoint runs the policy through ``farm_core.eval.run_rollout`` with the loader the ``eval`` command
-  provides (``app.cli.commands.eval.load_chunk_policy``).
-
-Each part is imported when first used; a missing part raises :class:`UnavailableError` (HTTP 503).
+* An ``expert`` episode (simulation only) does what ``farm record --operator expert`` does
+  (:class:`sim.recording.ExpertRecording`): the task's world carries the hand-held recording rig, the
+  recorder is pumped after every physics step, and the scripted expert drives it until the task ends;
+  FEATS force and the ArUco width are derived while recording. The e-stop turns that world's gripper
+  torque off and ends the expert at once.
+* A rollout of ``expert``/``expert-binary`` runs the scripted expert in a fresh task world through the
+  episode loop (:mod:`farm_core.eval.episode`); a rollout of a checkpoint runs ``farm eval``'s library
+  path (:func:`sim.evaluation.evaluate_checkpoint`).
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
-import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,15 @@ from app.services.adapters import (
 )
 from app.services.errors import UnavailableError
 from farm_core.errors import FarmError
+from farm_core.eval.episode import EpisodeHook, EpisodeLimits, run_episode
+from farm_core.eval.records import RolloutRecord
+from farm_core.recording import EpisodeMeta, Recorder, RecorderConfig, scan_episodes
 from farm_core.rig import Rig
+from sim.evaluation import evaluate_checkpoint
+from sim.recording import ExpertRecording
+from sim.rig import parse_sim_settings
+from sim.tasks.env import EnvConfig, TaskEnv
+from sim.tasks.registry import EXPERT_POLICIES, make_expert, task_entry
 
 log = logging.getLogger(__name__)
 
@@ -47,15 +54,8 @@ log = logging.getLogger(__name__)
 EXPERT_MAX_SIM_S = 60.0
 
 
-def _import(module: str, what: str) -> Any:
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as err:
-        raise UnavailableError(f"{what} is not available ({module} cannot be imported: {err})") from err
-
-
-def _files(meta: Any, folder: Path, incomplete: bool = False) -> EpisodeFiles:
-    streams = {k: (v.__dict__ if hasattr(v, "__dict__") else dict(v)) for k, v in meta.streams.items()}
+def _files(meta: EpisodeMeta, folder: Path, incomplete: bool = False) -> EpisodeFiles:
+    streams = {k: vars(v) for k, v in meta.streams.items()}
     stats = {"streams": streams, "status": meta.status, "notes": dict(meta.notes), "episode_id": meta.episode_id}
     if meta.error:
         stats["error"] = meta.error
@@ -65,7 +65,7 @@ def _files(meta: Any, folder: Path, incomplete: bool = False) -> EpisodeFiles:
 class RecorderEpisode:
     """One episode of a :class:`farm_core.recording.Recorder` (see :class:`RecorderSession`)."""
 
-    def __init__(self, recorder: Any, folder: Path, on_close: list[Any] | None = None) -> None:
+    def __init__(self, recorder: Recorder, folder: Path, on_close: list[Callable[[], Any]] | None = None) -> None:
         self.recorder = recorder
         self.folder = folder
         self._on_close = on_close or []
@@ -113,72 +113,35 @@ class ExpertEpisode(RecorderEpisode):
     """An expert demonstration in the task's own simulated world (see the module docstring)."""
 
     def __init__(self, rig: Rig, request: RecordingRequest, stop: StopSignal) -> None:
-        rec_mod = _import("farm_core.recording", "the episode recorder")
-        record_cli = _import("app.cli.commands.record", "the simulated recording rig")
-        env_mod = _import("sim.tasks.env", "the simulated tasks")
-        sim_rig = _import("sim.rig", "the simulated rig")
-        task_cls, expert_cls = record_cli.find_task_and_expert(request.task)
-        settings = rig.extras.get("settings") or sim_rig.parse_sim_settings({})
-        env = env_mod.TaskEnv(task_cls(), env_mod.EnvConfig(render_images=False, tactile_grid=False))
-        closers: list[Any] = [env.close]
+        settings = rig.extras.get("settings") or parse_sim_settings({})
+        self.recording = ExpertRecording(
+            request.task, request.episode_dir.parent, settings, stop=stop, max_time_s=EXPERT_MAX_SIM_S
+        )
         try:
-            rec_rig = record_cli.sim_recording_rig(env, settings)
-            closers.insert(0, lambda: [d.disconnect() for d in (rec_rig.camera, rec_rig.tactile, rec_rig.pose) if d])
-            missing: list[str] = []
-            derived = record_cli.derived_streams(rec_rig, False, False, missing)
-            recorder = rec_mod.Recorder(
-                rec_rig,
-                request.episode_dir.parent,
-                rec_mod.RecorderConfig(required=("camera", "tactile", "pose"), record_arm=False),
-                derived=derived,
-                mode="pump",
-            )
-            hook = env.world.add_post_step_hook(lambda _w: recorder.pump())
-            closers.insert(0, recorder.stop)
-            closers.insert(0, lambda: env.world.remove_hook(hook))
-            self.env, self.expert = env, expert_cls()
-            self.obs, self.info = env.reset(seed=request.seed)
-            self.expert.reset(env, self.obs)
-            recorder.start(
-                task=request.task,
-                operator=request.operator,
-                notes={"seed": request.seed, "expert": self.expert.name, "missing": missing, **request.metadata},
+            self.recording.start(
+                request.seed,
+                request.operator,
+                notes={"missing": self.recording.missing, **request.metadata},
                 episode_id=request.episode_dir.name,
             )
         except BaseException:
-            for fn in closers:
-                try:
-                    fn()
-                except Exception:
-                    log.exception("cleanup after a failed start")
+            self.recording.close()
             raise
-        super().__init__(recorder, request.episode_dir, closers)
+        super().__init__(self.recording.recorder, request.episode_dir, [self.recording.close])
         stop.on_emergency(self._make_safe)
 
     def _make_safe(self) -> None:
-        self.env.gripper.set_torque(False)
+        self.recording.env.gripper.set_torque(False)
 
     def drive(self, stop: StopSignal) -> dict[str, Any]:
         """Run the expert until the task ends, ``stop`` is set or :data:`EXPERT_MAX_SIM_S` pass."""
-        world = self.env.world
-        obs, info = self.obs, self.info
-        done = False
-        t0 = time.perf_counter()
-        while not done and not stop.is_set() and float(info.get("time_s", 0.0)) < EXPERT_MAX_SIM_S:
-            action = self.expert.act(obs, info)
-            self.recorder.log_values(
-                "expert",
-                world.now_ns(),
-                {"pose9": action[:9], "width_m": float(action[9]), "force_n": float(action[10])},
-            )
-            obs, _r, terminated, truncated, info = self.env.step(action)
-            done = bool(terminated or truncated)
+        ep = self.recording.run(stop)
         return {
-            "finished": done,
-            "success": bool(info.get("success")) if done else None,
-            "failure": info.get("failure"),
-            "sim_time_s": float(info.get("time_s", 0.0)),
-            "wall_s": round(time.perf_counter() - t0, 3),
+            "finished": ep.done,
+            "success": bool(ep.info.get("success")) if ep.done else None,
+            "failure": ep.info.get("failure"),
+            "sim_time_s": float(ep.info.get("time_s", 0.0)),
+            "wall_s": round(ep.wall_s, 3),
             "stopped": stop.is_set(),
         }
 
@@ -189,8 +152,7 @@ def default_recorder(rig: Rig, request: RecordingRequest, stop: StopSignal) -> R
         if not rig.is_sim:
             raise UnavailableError("operator 'expert' needs the simulated rig; on a real rig a person demonstrates")
         return ExpertEpisode(rig, request, stop)
-    rec_mod = _import("farm_core.recording", "the episode recorder")
-    recorder = rec_mod.Recorder(rig, request.episode_dir.parent, rec_mod.RecorderConfig())
+    recorder = Recorder(rig, request.episode_dir.parent, RecorderConfig())
     try:
         recorder.start(
             task=request.task,
@@ -213,35 +175,41 @@ def default_operator(rig: Rig, request: RecordingRequest, session: RecorderSessi
     return result
 
 
+class _ForceZTrace(EpisodeHook):
+    """The pad's normal force (N, FEATS sign) of every observation of an episode."""
+
+    def __init__(self) -> None:
+        self.trace: list[float] = []
+
+    def on_reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        self.trace = [float(obs["force_z_n"])]
+
+    def after_step(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        self.trace.append(float(obs["force_z_n"]))
+
+
 def _expert_rollout(request: RolloutRequest, index: int, stop: StopSignal) -> RolloutResult:
-    record_cli = _import("app.cli.commands.record", "the simulated tasks")
-    env_mod = _import("sim.tasks.env", "the simulated tasks")
-    task_cls, expert_cls = record_cli.find_task_and_expert(request.task)
     binary = request.policy == "expert-binary"
-    cfg = env_mod.EnvConfig(render_images=False, tactile_grid=False, scheme="binary" if binary else "dual")
-    env = env_mod.TaskEnv(task_cls(), cfg)
+    task = task_entry(request.task).make_task()
+    env = TaskEnv(task, EnvConfig(render_images=False, tactile_grid=False, scheme="binary" if binary else "dual"))
     try:
         stop.on_emergency(lambda: env.gripper.set_torque(False))
-        expert = expert_cls(binary=binary)
         seed = request.seed + index
-        obs, info = env.reset(seed=seed)
-        expert.reset(env, obs)
-        trace = [float(obs["force_z_n"])]
-        done = False
-        limit_s = request.max_duration_s or float("inf")
-        while not done and not stop.is_set() and float(info.get("time_s", 0.0)) < limit_s:
-            obs, _r, terminated, truncated, info = env.step(expert.act(obs, info))
-            trace.append(float(obs["force_z_n"]))
-            done = bool(terminated or truncated)
-        success = bool(info.get("success")) if done else False
-        failure = None if success else (info.get("failure") if done else ("stopped" if stop.is_set() else "timeout"))
+        forces = _ForceZTrace()
+        limits = EpisodeLimits(max_time_s=request.max_duration_s)
+        ep = run_episode(env, make_expert(request.task, binary=binary), seed, [forces], limits, stop)
+        trace = forces.trace
+        success = bool(ep.info.get("success")) if ep.done else False
+        failure = (
+            None if success else (ep.info.get("failure") if ep.done else ("stopped" if stop.is_set() else "timeout"))
+        )
         return RolloutResult(
             index=index,
             seed=seed,
             success=success,
             failure=failure,
             peak_force_n=float(np.min(trace)) if trace else None,
-            duration_s=float(info.get("time_s", 0.0)),
+            duration_s=float(ep.info.get("time_s", 0.0)),
             force_trace_n=trace,
         )
     finally:
@@ -252,15 +220,11 @@ def _checkpoint_rollout(request: RolloutRequest, index: int, stop: StopSignal) -
     """One rollout of a checkpoint through ``farm eval``'s library path (policy, observation adapter and
     the variant's gripper scheme exactly as ``farm eval`` runs them); the stop signal ends the run after
     this rollout (the rollout runs in its own simulated world, faster than real time)."""
-    cli = _import("app.cli.commands.eval", "the policy evaluation of `farm eval`")
-    evaluate = getattr(cli, "evaluate_checkpoint", None)
-    if evaluate is None:
-        raise UnavailableError("app.cli.commands.eval has no evaluate_checkpoint to run a checkpoint")
     if request.checkpoint_path is None:
         raise UnavailableError("the run has no checkpoint")
-    records: list[Any] = []
+    records: list[RolloutRecord] = []
     seed = request.seed + index
-    result = evaluate(
+    result = evaluate_checkpoint(
         request.checkpoint_path,
         request.task,
         1,
@@ -291,7 +255,7 @@ def default_rollout_check(rig: Rig, request: RolloutRequest) -> None:
     checkpoint folder (policy ``checkpoint``) still on disk."""
     if not rig.is_sim:
         raise UnavailableError("rollouts on the real rig need the deployment runner (not wired in this build)")
-    expert = request.policy in ("expert", "expert-binary")
+    expert = request.policy in EXPERT_POLICIES
     if not expert and (request.checkpoint_path is None or not Path(request.checkpoint_path).is_dir()):
         raise UnavailableError(
             f"the run's checkpoint folder {request.checkpoint_path} is not there (moved or deleted?): "
@@ -303,7 +267,7 @@ def default_rollout(rig: Rig, request: RolloutRequest, index: int, stop: StopSig
     """One rollout of the run's policy (simulation: in a fresh task world with automatic success)."""
     default_rollout_check(rig, request)
     try:
-        if request.policy in ("expert", "expert-binary"):
+        if request.policy in EXPERT_POLICIES:
             return _expert_rollout(request, index, stop)
         return _checkpoint_rollout(request, index, stop)
     except FarmError:
@@ -315,8 +279,7 @@ def repair_interrupted_episode(folder: Path) -> EpisodeFiles | None:
     readable part of its MCAP file, which is never modified) and return what is there; None without files."""
     if not (folder / "episode.json").is_file():
         return None
-    rec_mod = _import("farm_core.recording", "the episode recorder")
-    for meta in rec_mod.scan_episodes(folder.parent, repair=True):
+    for meta in scan_episodes(folder.parent, repair=True):
         if meta.episode_id == folder.name:
             return _files(meta, folder, incomplete=True)
     return None

@@ -1,7 +1,7 @@
 """Policy evaluation in simulation and the paper's whole experiment (``farm eval``, ``farm reproduce``).
 
 Two parts, both free of simulator imports (the ``sim`` package supplies environments through the callables
-and the backend passed in; ``app.cli.commands.eval`` / ``.reproduce`` wire them up):
+and the backend passed in; :mod:`sim.evaluation` wires them up):
 
 **Evaluating a checkpoint.** A task environment (``sim.tasks.env.TaskEnv`` behind
 :class:`VariantActionEnv`) executes one action per dataset step. :class:`PolicyObservationAdapter` turns each
@@ -790,7 +790,7 @@ def get_profile(name: str, **overrides: Any) -> ExperimentProfile:
 
 
 class ExperimentBackend(Protocol):
-    """The simulation side of the experiment (``app.cli.commands.reproduce`` implements it)."""
+    """The simulation side of the experiment (:class:`sim.evaluation.SimBackend` implements it)."""
 
     def record(self, task: str, n: int, out_dir: Path, seed: int, max_seconds: float | None) -> dict[str, Any]:
         """Record ``n`` expert episodes of ``task`` into ``out_dir`` (created); returns a summary."""

@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from farm_core.control.runner import ChunkPolicy
 from farm_core.errors import ConfigurationError, DataError, SafetyError
+from farm_core.eval.episode import EpisodeHook, EpisodeLimits, info_time_s, run_episode
 from farm_core.eval.metrics import success_rate, w1_equal_mass
 from farm_core.eval.records import RolloutRecord, peak_force
 
@@ -36,8 +37,6 @@ Info = dict[str, Any]
 
 #: keys tried, in order, in ``info`` and then in the observation, for the scalar normal grip force (N, FEATS sign)
 FORCE_KEYS = ("force_z_n", "normal_force_n", "force_n", "grip_force_n")
-#: info keys tried, in order, for the simulated time (s)
-TIME_KEYS = ("time_s", "t_s")
 
 
 class TaskEnv(Protocol):
@@ -49,11 +48,6 @@ class TaskEnv(Protocol):
 
 
 ForceFn = Callable[[Obs, Info], float | None]
-
-
-def _scalar(value: Any) -> float | None:
-    a = np.asarray(value, dtype=np.float64)
-    return float(a) if a.ndim == 0 or a.size == 1 else None
 
 
 def default_force(obs: Obs, info: Info) -> float | None:
@@ -73,12 +67,8 @@ def default_force(obs: Obs, info: Info) -> float | None:
 
 def env_time_s(info: Info, step: int, dt_s: float) -> float:
     """The environment's time from ``info`` (:data:`TIME_KEYS`), else ``step * dt_s``."""
-    for key in TIME_KEYS:
-        if key in info and info[key] is not None:
-            t = _scalar(info[key])
-            if t is not None:
-                return t
-    return step * dt_s
+    t = info_time_s(info)
+    return step * dt_s if t is None else t
 
 
 @dataclass(frozen=True)
@@ -109,6 +99,68 @@ def _stack(history: deque[Obs], n: int) -> Obs:
     return {k: np.stack([np.asarray(h[k]) for h in hist]) for k in hist[-1]}
 
 
+class ChunkAgent(EpisodeHook):
+    """A chunk policy as an episode agent: the last ``n_obs_steps`` observations (through ``obs_fn``)
+    stacked, one chunk predicted whenever the previous one is spent, its rows from ``skip_actions`` on
+    executed one per step (diffusion_policy's multi-step wrapper). It is also the hook that keeps the
+    observation history."""
+
+    def __init__(self, policy: ChunkPolicy, config: RolloutConfig, obs_fn: Callable[[Obs], Obs] | None = None) -> None:
+        self.policy = policy
+        self.config = config
+        self.obs_fn = obs_fn or (lambda o: o)
+        self.history: deque[Obs] = deque(maxlen=config.n_obs_steps)
+        self.queue: deque[npt.NDArray[np.float64]] = deque()
+
+    def reset(self, env: object, obs: Obs) -> None:
+        self.history.clear()
+        self.history.append(self.obs_fn(obs))
+        self.queue.clear()
+
+    def after_step(self, obs: Obs, info: Info) -> None:
+        self.history.append(self.obs_fn(obs))
+
+    def act(self, obs: Obs, info: Info) -> npt.NDArray[np.float64]:
+        if not self.queue:
+            cfg = self.config
+            chunk = np.asarray(self.policy.predict_chunk(_stack(self.history, cfg.n_obs_steps)))
+            if chunk.ndim != 2:
+                raise DataError(f"policy returned a chunk of shape {chunk.shape}; expected (n_actions, action_dim)")
+            rows = chunk[cfg.skip_actions : cfg.skip_actions + cfg.n_action_steps]
+            if rows.shape[0] == 0:
+                raise DataError(
+                    f"policy chunk of {chunk.shape[0]} actions leaves none after skipping {cfg.skip_actions}"
+                )
+            self.queue.extend(rows)
+        return self.queue.popleft()
+
+
+class ForceTrace(EpisodeHook):
+    """The episode's normal force samples (``force_fn``, finite ones) and their times (s)."""
+
+    def __init__(self, force_fn: ForceFn, dt_s: float) -> None:
+        self.force_fn = force_fn
+        self.dt_s = dt_s
+        self.t_s: list[float] = []
+        self.f_n: list[float] = []
+        self.steps = 0
+
+    def _sample(self, obs: Obs, info: Info) -> None:
+        f = self.force_fn(obs, info)
+        if f is not None and math.isfinite(f):
+            self.t_s.append(env_time_s(info, self.steps, self.dt_s))
+            self.f_n.append(f)
+
+    def on_reset(self, obs: Obs, info: Info) -> None:
+        self.steps = 0
+        self.t_s, self.f_n = [], []
+        self._sample(obs, info)
+
+    def after_step(self, obs: Obs, info: Info) -> None:
+        self.steps += 1
+        self._sample(obs, info)
+
+
 def run_rollout(
     env: TaskEnv,
     policy: ChunkPolicy,
@@ -118,64 +170,37 @@ def run_rollout(
     force_fn: ForceFn = default_force,
     obs_fn: Callable[[Obs], Obs] | None = None,
 ) -> RolloutRecord:
-    """One rollout from ``env.reset(seed=seed)`` until terminated/truncated or ``max_steps``."""
+    """One rollout from ``env.reset(seed=seed)`` until terminated/truncated or ``max_steps``
+    (:func:`farm_core.eval.episode.run_episode` with a :class:`ChunkAgent`)."""
     cfg = config or RolloutConfig()
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()
     wall0 = time.perf_counter()
-    to_policy = obs_fn or (lambda o: o)
-    obs, info = env.reset(seed=seed)
-    history: deque[Obs] = deque([to_policy(obs)], maxlen=cfg.n_obs_steps)
-    t_s: list[float] = []
-    f_n: list[float] = []
-
-    def sample(step: int, o: Obs, inf: Info) -> None:
-        f = force_fn(o, inf)
-        if f is not None and math.isfinite(f):
-            t_s.append(env_time_s(inf, step, cfg.dt_s))
-            f_n.append(f)
-
-    sample(0, obs, info)
-    steps = 0
-    terminated = truncated = False
-    failure: str | None = None
-    success = False
-    try:
-        while not (terminated or truncated) and steps < cfg.max_steps:
-            chunk = np.asarray(policy.predict_chunk(_stack(history, cfg.n_obs_steps)))
-            if chunk.ndim != 2:
-                raise DataError(f"policy returned a chunk of shape {chunk.shape}; expected (n_actions, action_dim)")
-            rows = chunk[cfg.skip_actions : cfg.skip_actions + cfg.n_action_steps]
-            if rows.shape[0] == 0:
-                raise DataError(
-                    f"policy chunk of {chunk.shape[0]} actions leaves none after skipping {cfg.skip_actions}"
-                )
-            for action in rows:
-                obs, _reward, terminated, truncated, info = env.step(action)
-                steps += 1
-                history.append(to_policy(obs))
-                sample(steps, obs, info)
-                if terminated or truncated or steps >= cfg.max_steps:
-                    break
-        success = bool(info.get("success", False))
-        failure = None if success else (info.get("failure") or ("timeout" if not terminated else "unknown"))
-    except SafetyError as err:
-        success, failure = False, f"safety: {err}"
-    duration = env_time_s(info, steps, cfg.dt_s)
+    agent = ChunkAgent(policy, cfg, obs_fn)
+    trace = ForceTrace(force_fn, cfg.dt_s)
+    ep = run_episode(
+        env, agent, seed, hooks=(agent, trace), limits=EpisodeLimits(max_steps=cfg.max_steps), catch=(SafetyError,)
+    )
+    failure: str | None
+    if ep.error is not None:
+        success, failure = False, f"safety: {ep.error}"
+    else:
+        success = bool(ep.info.get("success", False))
+        failure = None if success else (ep.info.get("failure") or ("timeout" if not ep.terminated else "unknown"))
     return RolloutRecord(
         index=index,
         seed=seed,
         success=success,
         failure=None if success else str(failure),
-        steps=steps,
-        duration_s=duration,
+        steps=ep.steps,
+        duration_s=env_time_s(ep.info, ep.steps, cfg.dt_s),
         wall_s=time.perf_counter() - wall0,
-        peak_force_n=peak_force(f_n),
-        terminated=bool(terminated),
-        truncated=bool(truncated) or (not terminated and steps >= cfg.max_steps),
-        force_t_s=t_s,
-        force_n=f_n,
+        peak_force_n=peak_force(trace.f_n),
+        terminated=ep.terminated,
+        truncated=ep.truncated or (not ep.terminated and ep.steps >= cfg.max_steps),
+        force_t_s=trace.t_s,
+        force_n=trace.f_n,
     )
 
 

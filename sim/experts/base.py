@@ -14,6 +14,7 @@ either fully open or fully closed (target width 0, no force target) and it never
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from farm_core.control.rotation import axis_angle_from_matrix, matrix_from_axis_angle, pose9_from_matrix
+from farm_core.eval.episode import EpisodeHook, run_episode
 from sim.tasks.env import TaskEnv
 
 FloatArray = npt.NDArray[np.float64]
@@ -182,19 +184,30 @@ def top_down(yaw_rad: float = 0.0) -> FloatArray:
     return np.stack([x, y, z], axis=1)
 
 
-def run_episode(env: TaskEnv, expert: Expert, seed: int, frame_cb: Any = None) -> dict[str, Any]:
-    """Roll out one episode; returns the final info plus ``duration_s``. ``frame_cb(env, obs)`` per step."""
-    obs, info = env.reset(seed=seed)
-    expert.reset(env, obs)
-    if frame_cb is not None:
-        frame_cb(env, obs)
-    while True:
-        action = expert.act(obs, info)
-        obs, _, terminated, truncated, info = env.step(action)
-        if frame_cb is not None:
-            frame_cb(env, obs)
-        if terminated or truncated:
-            break
-    out = dict(info)
-    out["duration_s"] = float(info["time_s"])
+class _FrameHook(EpisodeHook):
+    """Calls ``frame_cb(env, obs)`` after the reset and after every step."""
+
+    def __init__(self, env: TaskEnv, frame_cb: Callable[[TaskEnv, dict[str, Any]], None]) -> None:
+        self.env = env
+        self.frame_cb = frame_cb
+
+    def on_reset(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        self.frame_cb(self.env, obs)
+
+    def after_step(self, obs: dict[str, Any], info: dict[str, Any]) -> None:
+        self.frame_cb(self.env, obs)
+
+
+def run_expert_episode(
+    env: TaskEnv,
+    expert: Expert,
+    seed: int,
+    frame_cb: Callable[[TaskEnv, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Roll out one episode to its end (:func:`farm_core.eval.episode.run_episode`); returns the final info
+    plus ``duration_s``. ``frame_cb(env, obs)`` after the reset and every step."""
+    hooks = [_FrameHook(env, frame_cb)] if frame_cb is not None else []
+    episode = run_episode(env, expert, seed, hooks=hooks)
+    out = dict(episode.info)
+    out["duration_s"] = float(episode.info["time_s"])
     return out

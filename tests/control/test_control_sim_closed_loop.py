@@ -24,7 +24,7 @@ def test_grape_grasp_holds_the_target_force_in_mujoco() -> None:
         forces.append(float(obs["force_z_n"]))  # type: ignore[arg-type]
         modes.append(env.controller.mode.value)
 
-    out = experts_base.run_episode(env, expert, 0, record)
+    out = experts_base.run_expert_episode(env, expert, 0, record)
     f = np.asarray(forces)
     in_force = np.asarray(modes) == GripperMode.FORCE.value
     assert in_force.sum() > 25, "the controller never held the grape in force mode"

@@ -98,7 +98,7 @@ def test_variant_actions_become_the_environment_action() -> None:
 def test_adapter_on_the_simulated_task_environment(variant: str) -> None:
     """The real environment (rendered wrist camera, gel grid or tactile image, ArUco width) through the
     factory farm eval uses gives the dataset's features."""
-    from app.cli.commands.eval import make_env_factory
+    from sim.evaluation import make_env_factory
 
     cfg = ObservationConfig(variant)  # type: ignore[arg-type]
     factory, facts = make_env_factory("grape", cfg.variant, cfg, 0.04)

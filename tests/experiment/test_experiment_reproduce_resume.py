@@ -33,7 +33,7 @@ class Interrupt(KeyboardInterrupt):
 
 
 def test_reproduce_resumes_after_interruption(tmp_path: Path) -> None:
-    from app.cli.commands.reproduce import SimBackend
+    from sim.evaluation import SimBackend
 
     torch.set_num_threads(1)
     out = tmp_path / "exp"

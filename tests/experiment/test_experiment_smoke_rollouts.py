@@ -53,7 +53,7 @@ def _check(result: dict[str, object], n: int, max_s: float) -> None:
 def test_smoke_policy_completes_rollouts_on_each_task(
     task: str, smoke_checkpoints: dict[str, Path], tmp_path: Path
 ) -> None:
-    from app.cli.commands.eval import evaluate_checkpoint
+    from sim.evaluation import evaluate_checkpoint
 
     max_s = 0.4
     res = evaluate_checkpoint(
@@ -77,7 +77,7 @@ def test_smoke_policy_completes_rollouts_on_each_task(
 def test_vision_only_policy_runs_the_binary_gripper_and_reports_missing_demos(
     smoke_checkpoints: dict[str, Path], tmp_path: Path
 ) -> None:
-    from app.cli.commands.eval import evaluate_checkpoint
+    from sim.evaluation import evaluate_checkpoint
 
     ckpt = smoke_checkpoints["vision-only"]
     res = evaluate_checkpoint(ckpt, "grape", 1, seed=0, demos=tmp_path / "nowhere", max_duration_s=0.3, device="cpu")
@@ -91,7 +91,7 @@ def test_policy_runner_stepped_mode_drops_stale_actions_and_completes(
 ) -> None:
     """``farm eval --mode runner``: the policy runner in stepped mode on the MuJoCo task; a chunk released
     0.1 s after its observation loses its first three 0.04 s actions, the rest are executed."""
-    from app.cli.commands.eval import evaluate_checkpoint
+    from sim.evaluation import evaluate_checkpoint
 
     res = evaluate_checkpoint(
         smoke_checkpoints["vision-only"],

@@ -95,9 +95,9 @@ def test_record_expert_then_build_and_export(tmp_path: Path, capsys: pytest.Capt
         recalibrated = {**recorded, "config_blake2b": "1" * 32}  # same network, another shear gain
         assert force_estimator_mismatch(recorded, recalibrated) is not None
         assert demo_context(eps).force_estimator == recorded  # the raw episodes say the same
-        from app.cli.commands.eval import _rollout_force_estimator
+        from farm_core.eval.feats import rollout_force_estimator
 
-        assert force_estimator_mismatch(recorded, _rollout_force_estimator()) is None  # both the shipped weights
+        assert force_estimator_mismatch(recorded, rollout_force_estimator()) is None  # both the shipped weights
     assert force_estimator_mismatch(None, {"weights_blake2b": "x"}) is None
     rc, exported = _run(
         ["dataset", "export-lerobot", "--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "lr"), "--json"],

@@ -7,7 +7,7 @@ import pytest
 
 from farm_core.datasets.schema import ACTION_NAMES
 from farm_core.errors import ConfigurationError
-from sim.experts.base import run_episode
+from sim.experts.base import run_expert_episode
 from sim.experts.grape import GrapeExpert
 from sim.tasks import TASK_NAMES, make_task
 from sim.tasks.base import FAILURES
@@ -53,7 +53,7 @@ def test_action_must_be_the_11_dim_farm_action() -> None:
 
 def _trace(env: TaskEnv, seed: int) -> tuple[list[float], dict[str, object]]:
     forces: list[float] = []
-    out = run_episode(env, GrapeExpert(), seed, lambda e, o: forces.append(float(o["force_z_n"])))
+    out = run_expert_episode(env, GrapeExpert(), seed, lambda e, o: forces.append(float(o["force_z_n"])))
     return forces, out
 
 
@@ -90,7 +90,7 @@ def test_randomisation_stays_within_its_ranges(name: str) -> None:
 
 def test_binary_scheme_drives_the_gripper_open_and_closed() -> None:
     env = TaskEnv(GrapeTask(), EnvConfig(render_images=False, tactile_grid=False, scheme="binary"))
-    out = run_episode(env, GrapeExpert(binary=True), seed=1000)
+    out = run_expert_episode(env, GrapeExpert(binary=True), seed=1000)
     env.close()
     assert out["failure"] == "crushed", out
 

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from sim.experts.base import run_episode
+from sim.experts.base import run_expert_episode
 from sim.experts.grape import GrapeExpert, GrapeExpertConfig
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.grape import CRUSHED_RGBA, GRAPE_RGBA, GrapeConfig, GrapeTask
@@ -26,7 +26,7 @@ def env() -> Iterator[TaskEnv]:
 
 
 def test_expert_puts_the_grape_intact_in_the_bowl(env: TaskEnv) -> None:
-    out = run_episode(env, GrapeExpert(), seed=1000)
+    out = run_expert_episode(env, GrapeExpert(), seed=1000)
     assert out["success"] and out["failure"] is None, out
     p = env.privileged()
     assert not p["crushed"] and not p["attached"]
@@ -37,7 +37,7 @@ def test_expert_puts_the_grape_intact_in_the_bowl(env: TaskEnv) -> None:
 
 
 def test_full_close_crushes_the_grape_visibly(env: TaskEnv) -> None:
-    out = run_episode(env, GrapeExpert(binary=True), seed=1000)
+    out = run_expert_episode(env, GrapeExpert(binary=True), seed=1000)
     assert not out["success"] and out["failure"] == "crushed", out
     assert out["peak_force_n"] > 2.5
     m = env.world.model
@@ -48,7 +48,7 @@ def test_full_close_crushes_the_grape_visibly(env: TaskEnv) -> None:
 
 
 def test_weak_grip_slips_off_the_grape(env: TaskEnv) -> None:
-    out = run_episode(env, GrapeExpert(config=GrapeExpertConfig(grip_force_n=-0.6)), seed=1000)
+    out = run_expert_episode(env, GrapeExpert(config=GrapeExpertConfig(grip_force_n=-0.6)), seed=1000)
     assert out["failure"] == "slipped", out
     assert env.privileged()["attached"], "a weak grip must not pull the grape off the toothpick"
 
@@ -73,6 +73,6 @@ def test_crush_threshold_is_configurable() -> None:
     env = TaskEnv(
         GrapeTask(GrapeConfig(crush_force_n=1.2, randomize=False)), EnvConfig(render_images=False, tactile_grid=False)
     )
-    out = run_episode(env, GrapeExpert(), seed=0)  # the expert squeezes 1.7 N
+    out = run_expert_episode(env, GrapeExpert(), seed=0)  # the expert squeezes 1.7 N
     env.close()
     assert out["failure"] == "crushed", out

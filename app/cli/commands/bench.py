@@ -4,31 +4,44 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-from typing import Any
+from typing import Any, Protocol
 
+from app.bench import api, control, feats, policy, record, sim, stream
 from app.cli.output import emit
 
-BENCHES = ("policy", "feats", "stream", "control", "record", "sim", "api")
+
+class Bench(Protocol):
+    """A benchmark module."""
+
+    __doc__: str | None
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None: ...
+
+    def run(self, args: argparse.Namespace) -> dict[str, Any]: ...
+
+
+BENCHES: dict[str, Bench] = {
+    "policy": policy,
+    "feats": feats,
+    "stream": stream,
+    "control": control,
+    "record": record,
+    "sim": sim,
+    "api": api,
+}
 
 
 def register(sub: Any) -> None:
     parser = sub.add_parser("bench", help="run a benchmark; --json prints one JSON object")
     bsub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    for name in BENCHES:
-        try:
-            module = importlib.import_module(f"app.bench.{name}")
-        except ModuleNotFoundError as err:
-            if err.name == f"app.bench.{name}":
-                continue
-            raise
+    for name, module in BENCHES.items():
         p = bsub.add_parser(name, help=(module.__doc__ or name).strip().splitlines()[0])
         p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
         module.add_arguments(p)
         p.set_defaults(handler=_make_handler(module))
 
 
-def _make_handler(module: Any) -> Any:
+def _make_handler(module: Bench) -> Any:
     def handler(args: argparse.Namespace) -> int:
         result = module.run(args)
         emit(result, args.json)

@@ -9,8 +9,9 @@ network, one short rollout — the plumbing in minutes on a CPU, numbers without
 
 Every stage leaves a marker in ``DIR/stages/``; running the same command again skips finished stages, so
 an interrupted run continues (``--restart`` discards a previous run in DIR). The stages are library calls:
-recording through ``farm record``'s expert recorder, :func:`farm_core.datasets.build.build_dataset`,
-:class:`farm_core.policy.train.Trainer` and ``farm eval``'s :func:`~app.cli.commands.eval.evaluate_checkpoint`.
+recording through :func:`sim.recording.record_expert_demos`, :func:`farm_core.datasets.build.build_dataset`,
+:class:`farm_core.policy.train.Trainer` and :func:`sim.evaluation.evaluate_checkpoint`
+(:class:`sim.evaluation.SimBackend`).
 See :mod:`farm_core.eval.experiment`.
 """
 
@@ -22,6 +23,7 @@ from typing import Any
 
 from app.cli.output import emit, progress
 from farm_core.eval.experiment import PROFILES, TASKS, get_profile, reset_experiment, run_experiment
+from sim.evaluation import SimBackend
 
 
 def register(sub: Any) -> None:
@@ -40,42 +42,6 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=run)
 
 
-class SimBackend:
-    """The simulation side of :func:`~farm_core.eval.experiment.run_experiment`."""
-
-    def __init__(self, device: str | None = None) -> None:
-        self.device = device
-
-    def record(self, task: str, n: int, out_dir: Path, seed: int, max_seconds: float | None) -> dict[str, Any]:
-        from app.cli.commands.record import record_expert
-
-        args = argparse.Namespace(
-            rig="sim",
-            task=task,
-            episodes=n,
-            operator="expert",
-            out=out_dir,
-            seed=seed,
-            seconds=20.0,
-            keep_failed=max_seconds is not None,  # cut demonstrations are kept (they end before the task does)
-            max_seconds=max_seconds,
-            max_attempts=None,
-            no_force=False,
-            no_width=False,
-        )
-        return record_expert(args)
-
-    def evaluate(
-        self, checkpoint: Path, task: str, n: int, seed: int, out_dir: Path, max_duration_s: float | None
-    ) -> dict[str, Any]:
-        from app.cli.commands.eval import evaluate_checkpoint
-
-        result = evaluate_checkpoint(
-            checkpoint, task, n, seed, out=out_dir, max_duration_s=max_duration_s, device=self.device
-        )
-        return result.to_dict()
-
-
 def run(args: argparse.Namespace) -> int:
     from farm_core.force.estimator import feats_device
 
@@ -91,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(max(1, threads))
     if args.restart:
         reset_experiment(args.out)
-    result = run_experiment(profile, args.out, SimBackend(args.device), device=args.device, progress=progress)
+    result = run_experiment(
+        profile, args.out, SimBackend(args.device, progress=progress), device=args.device, progress=progress
+    )
     emit(result.to_dict(), args.json)
     return 0

@@ -11,7 +11,6 @@ for the first ``--render-episodes`` episodes.
 from __future__ import annotations
 
 import argparse
-import importlib
 import time
 from collections import Counter
 from pathlib import Path
@@ -19,8 +18,12 @@ from typing import Any
 
 from app.cli.output import emit, progress
 from farm_core.errors import ConfigurationError
-from sim.experts import POLICIES as EXPERT_POLICIES
-from sim.tasks import TASK_NAMES
+from farm_core.eval.experiment import checkpoint_info, demo_context
+from sim.evaluation import run_checkpoint_episode
+from sim.experts.base import run_expert_episode
+from sim.tasks.env import EnvConfig, TaskEnv
+from sim.tasks.registry import EXPERT_POLICIES, TASK_NAMES, make_expert, make_task
+from sim.tasks.video import EpisodeVideo
 
 
 def register(sub: Any) -> None:
@@ -43,40 +46,19 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=run_command)
 
 
-def _checkpoint_runner(path: str) -> Any:
-    """The function that rolls a checkpoint out on a TaskEnv, from the evaluation module, or a clear error."""
-    folder = Path(path)
-    if not folder.exists():
+def _check_checkpoint(path: str) -> None:
+    """A clear error for a ``--policy`` that is neither an expert nor a checkpoint folder."""
+    if not Path(path).exists():
         raise ConfigurationError(
             f"--policy {path}: not 'expert', 'expert-binary' or an existing checkpoint folder "
             "(train one with 'farm train')"
         )
-    try:
-        module = importlib.import_module("app.cli.commands.eval")
-    except ModuleNotFoundError as err:
-        raise ConfigurationError(
-            f"--policy {path}: checkpoint rollouts need the evaluation module (app.cli.commands.eval), which is "
-            f"not available yet ({err}); use --policy expert or expert-binary"
-        ) from err
-    fn = getattr(module, "run_checkpoint_episode", None)
-    if fn is None:
-        raise ConfigurationError(
-            f"--policy {path}: app.cli.commands.eval has no run_checkpoint_episode(env, checkpoint, seed) yet; "
-            "use 'farm eval --checkpoint' or --policy expert"
-        )
-    return fn
 
 
-def _env_config(policy: str, is_expert: bool) -> Any:
+def _env_config(policy: str, is_expert: bool) -> EnvConfig:
     """Experts need no rendered observations; a checkpoint gets them, stepped at its training rate."""
-    from sim.tasks.env import EnvConfig
-
     if is_expert:
         return EnvConfig(render_images=False, tactile_grid=False)
-    try:
-        from farm_core.eval.experiment import checkpoint_info, demo_context
-    except ImportError:
-        return EnvConfig()
     info = checkpoint_info(policy)
     return EnvConfig(control_period_s=float(demo_context(info.dataset).dt_s))
 
@@ -89,16 +71,11 @@ def run_command(args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Roll out ``args.episodes`` episodes and summarise them (see the module docstring)."""
-    from sim.experts import make_expert
-    from sim.experts.base import run_episode
-    from sim.tasks import make_task
-    from sim.tasks.env import TaskEnv
-    from sim.tasks.video import EpisodeVideo
-
     if args.episodes < 1:
         raise ConfigurationError("--episodes must be >= 1")
     is_expert = args.policy in EXPERT_POLICIES
-    checkpoint_fn = None if is_expert else _checkpoint_runner(args.policy)
+    if not is_expert:
+        _check_checkpoint(args.policy)
     env = TaskEnv(make_task(args.task), _env_config(args.policy, is_expert))
     video = EpisodeVideo(args.render, tuple(args.render_size)) if args.render is not None else None
     outcomes: list[dict[str, Any]] = []
@@ -118,10 +95,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 expert = make_expert(args.task, binary=args.policy == "expert-binary")
                 if cb is not None:
                     expert_ref["expert"] = expert
-                info = run_episode(env, expert, seed, cb)
+                info = run_expert_episode(env, expert, seed, cb)
             else:
-                assert checkpoint_fn is not None
-                info = dict(checkpoint_fn(env, args.policy, seed))
+                info = dict(run_checkpoint_episode(env, args.policy, seed))
                 info.setdefault("duration_s", float(info.get("time_s", 0.0)))
             wall = time.perf_counter() - t0
             if video is not None and i < args.render_episodes:
