@@ -19,6 +19,8 @@ vectors ``(To, D)`` float32 raw (not normalised; ``.stats`` gives the statistics
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,8 @@ from torch.utils.data import Dataset as TorchDataset
 from farm_core.datasets.schema import ACTION, FeatureSpec, Stats
 from farm_core.datasets.store import Dataset, open_dataset
 from farm_core.errors import ConfigurationError
+
+log = logging.getLogger(__name__)
 
 
 def window_indices(
@@ -45,7 +49,8 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
     """Windows over a FARM dataset store (see the module docstring for the exact semantics).
 
     ``in_memory`` loads every array once (fast random access for training); otherwise arrays are read from
-    the store on each access.
+    the store on each access. ``episodes`` restricts the samples to those episode indices (a held-out split);
+    windows never cross an episode's bounds either way, and ``stats`` stay the whole store's.
     """
 
     def __init__(
@@ -55,6 +60,7 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         action_horizon: int = 32,
         action_offset: int | None = None,
         in_memory: bool = True,
+        episodes: Sequence[int] | None = None,
     ) -> None:
         if obs_horizon < 1 or action_horizon < 1:
             raise ConfigurationError("obs_horizon and action_horizon must be >= 1")
@@ -74,6 +80,14 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         self._ep_of_step = np.repeat(np.arange(len(ends)), ends - starts) if n else np.zeros(0, np.int64)
         self._starts = starts
         self._ends = ends
+        self._index: npt.NDArray[np.int64] | None = None
+        if episodes is not None:
+            chosen = sorted(set(int(e) for e in episodes))
+            bad = [e for e in chosen if not 0 <= e < len(ends)]
+            if bad:
+                raise ConfigurationError(f"episodes {bad} are not in the dataset ({len(ends)} episodes)")
+            parts = [np.arange(starts[e], ends[e], dtype=np.int64) for e in chosen]
+            self._index = np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
     @property
     def features(self) -> dict[str, FeatureSpec]:
@@ -92,7 +106,7 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         return self.store.variant
 
     def __len__(self) -> int:
-        return int(self.store.n_steps)
+        return int(self.store.n_steps) if self._index is None else len(self._index)
 
     def _take(self, name: str, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
         arr = self._arrays[name]
@@ -107,6 +121,8 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
             index += len(self)
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
+        if self._index is not None:
+            index = int(self._index[index])
         ep = int(self._ep_of_step[index])
         start, end = int(self._starts[ep]), int(self._ends[ep])
         out: dict[str, torch.Tensor] = {}
@@ -123,3 +139,57 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         out[ACTION] = torch.from_numpy(self._take(ACTION, act_idx).astype(np.float32, copy=False))
         out["action_is_pad"] = torch.from_numpy(act_pad)
         return out
+
+    def get_batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        """The items at ``indices`` stacked, exactly as ``default_collate([self[i] for i in indices])`` but in
+        one gather per feature (the training loop's data path: no per-item tensors, one uint8 -> float
+        conversion per image feature)."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        n = len(self)
+        if idx.size and (idx.min() < -n or idx.max() >= n):
+            raise IndexError(f"indices out of range for {n} samples")
+        idx = np.where(idx < 0, idx + n, idx)
+        if self._index is not None:
+            idx = self._index[idx]
+        ep = self._ep_of_step[idx]
+        start, end = self._starts[ep][:, None], self._ends[ep][:, None]
+        obs_raw = idx[:, None] + np.arange(-(self.obs_horizon - 1), 1, dtype=np.int64)
+        obs_idx = np.clip(obs_raw, start, end - 1)
+        act_raw = idx[:, None] + self.action_offset + np.arange(self.action_horizon, dtype=np.int64)
+        act_idx = np.clip(act_raw, start, end - 1)
+        out: dict[str, torch.Tensor] = {}
+        for name in self.obs_keys:
+            values = self._gather(name, obs_idx)
+            if self.store.features[name].kind == "image":
+                out[name] = torch.from_numpy(values).permute(0, 1, 4, 2, 3).to(torch.float32).div_(255.0)
+            else:
+                out[name] = torch.from_numpy(values.astype(np.float32, copy=False))
+        out[ACTION] = torch.from_numpy(self._gather(ACTION, act_idx).astype(np.float32, copy=False))
+        out["action_is_pad"] = torch.from_numpy((act_raw < start) | (act_raw >= end))
+        return out
+
+    def _gather(self, name: str, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
+        """``array[idx]`` for an index array of any shape (in memory: one fancy index; on disk: per row)."""
+        arr = self._arrays[name]
+        if isinstance(arr, np.ndarray):
+            return np.ascontiguousarray(arr[idx])
+        return np.stack([self._take(name, row) for row in idx])
+
+
+def split_windows(
+    path: str | Path, obs_horizon: int, action_horizon: int, val_episodes: int
+) -> tuple[WindowDataset, WindowDataset | None]:
+    """Training windows of every episode but the last ``val_episodes``, and held-out windows of those.
+
+    A dataset with no more episodes than ``val_episodes`` holds none out (every episode trains, and the
+    second value is None), as does ``val_episodes = 0``.
+    """
+    store = open_dataset(path)
+    n = store.n_episodes
+    if val_episodes <= 0 or n <= val_episodes:
+        if val_episodes > 0:
+            log.warning("the dataset has %d episodes, too few to hold %d out: no held-out chunk error", n, val_episodes)
+        return WindowDataset(path, obs_horizon, action_horizon), None
+    train = WindowDataset(path, obs_horizon, action_horizon, episodes=range(n - val_episodes))
+    val = WindowDataset(path, obs_horizon, action_horizon, episodes=range(n - val_episodes, n))
+    return train, val

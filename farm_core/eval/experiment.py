@@ -926,20 +926,22 @@ def train_policy(
     device: str | None,
 ) -> dict[str, Any]:
     """Train one policy with the library trainer (resumes from ``out_dir``'s newest checkpoint)."""
-    from farm_core.datasets.training import WindowDataset
+    from farm_core.datasets.store import open_dataset
+    from farm_core.datasets.training import split_windows
     from farm_core.policy.config import policy_config_from_features, train_config_for_preset
     from farm_core.policy.train import Trainer
 
-    ds = WindowDataset(dataset)
-    pcfg = policy_config_from_features(variant, ds.features, preset)
-    ds = WindowDataset(dataset, obs_horizon=pcfg.n_obs_steps, action_horizon=pcfg.horizon)
+    pcfg = policy_config_from_features(variant, open_dataset(dataset).features, preset)
     overrides: dict[str, Any] = {"steps": steps, "batch_size": batch_size}
     if steps is not None:
         overrides["save_every"] = max(1, steps)
         overrides["log_every"] = max(1, min(steps, 10))
         overrides["warmup_steps"] = min(train_config_for_preset(preset).warmup_steps, max(0, steps // 2))
     tcfg = train_config_for_preset(preset, **overrides)
-    trainer = Trainer(pcfg, tcfg, ds, out_dir, device=device, dataset_path=str(Path(dataset).resolve()))
+    ds, val = split_windows(dataset, pcfg.n_obs_steps, pcfg.horizon, tcfg.val_episodes)
+    trainer = Trainer(
+        pcfg, tcfg, ds, out_dir, device=device, dataset_path=str(Path(dataset).resolve()), val_dataset=val
+    )
     result = trainer.run(progress=False)
     return result.to_dict()
 

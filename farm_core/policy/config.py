@@ -6,8 +6,10 @@ training and DDIM inference. The variant-specific parts (which image inputs, the
 their component names) come from the dataset's features (:mod:`farm_core.datasets.schema` or the store
 attrs), never from per-variant code.
 
-Two presets exist: ``paper`` (the paper's network, 60,000 steps at batch 64) and ``smoke`` (a tiny network
-that trains in CI minutes on a CPU).
+Three presets exist: ``paper`` (the paper's network, 60,000 steps at batch 64), ``cpu`` (a policy that
+learns its task in under 45 minutes on two CPU cores: a small encoder and U-Net, no random crop, state and
+action components normalised over at least ``norm_min_range``; ``docs/policies.md`` has the ablation that
+chose it) and ``smoke`` (a tiny network that trains in CI minutes on a CPU and proves the plumbing only).
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from farm_core.datasets.schema import ACTION, STATE, FeatureSpec, Variant, check_variant, variant_schema
 from farm_core.errors import ConfigurationError
 
-Preset = Literal["smoke", "paper"]
-PRESETS: tuple[Preset, ...] = ("smoke", "paper")
+Preset = Literal["smoke", "cpu", "paper"]
+PRESETS: tuple[Preset, ...] = ("smoke", "cpu", "paper")
 
 
 class _Frozen(BaseModel):
@@ -66,6 +68,8 @@ class PolicyConfig(_Frozen):
     inference_scheduler: Literal["DDIM", "DDPM"] = "DDIM"
     num_inference_steps: int = 10
     do_mask_loss_for_padding: bool = False
+    #: smallest range (raw units) a state or action component is normalised over (0: plain min-max)
+    norm_min_range: float = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
@@ -94,6 +98,8 @@ class PolicyConfig(_Frozen):
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
         if self.diffusion_step_embed_dim % 2:
             raise ValueError("diffusion_step_embed_dim must be even")
+        if self.norm_min_range < 0:
+            raise ValueError("norm_min_range must be >= 0")
         return self
 
     @property
@@ -131,13 +137,24 @@ class TrainConfig(_Frozen):
     log_every: int = 50
     seed: int = 0
     num_workers: int = 0
+    #: the last N episodes of the dataset are held out of training; the held-out chunk error
+    #: (:mod:`farm_core.policy.validation`) is measured on them every ``val_every`` steps and at the end
+    val_episodes: int = 0
+    val_every: int = 1000
+    #: noise samples (and timesteps) drawn per window and step: the image encoders run once per window,
+    #: the U-Net on every draw (K > 1 trains the denoiser on more samples per image encoding)
+    noise_draws: int = 1
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
         if self.steps < 0 or self.batch_size < 1:
             raise ValueError("steps must be >= 0 and batch_size >= 1")
-        if self.save_every < 1 or self.log_every < 1:
-            raise ValueError("save_every and log_every must be >= 1")
+        if self.save_every < 1 or self.log_every < 1 or self.val_every < 1:
+            raise ValueError("save_every, log_every and val_every must be >= 1")
+        if self.val_episodes < 0:
+            raise ValueError("val_episodes must be >= 0")
+        if self.noise_draws < 1:
+            raise ValueError("noise_draws must be >= 1")
         if not 0 <= self.ema_min_decay <= self.ema_max_decay < 1:
             raise ValueError("need 0 <= ema_min_decay <= ema_max_decay < 1")
         return self
@@ -153,10 +170,30 @@ POLICY_PRESETS: dict[Preset, dict[str, Any]] = {
         "down_dims": (32, 64, 128),
         "diffusion_step_embed_dim": 32,
     },
+    "cpu": {
+        "vision_backbone": "tiny",
+        "tiny_channels": (32, 64, 64),
+        "spatial_softmax_num_keypoints": 16,
+        "crop_shape": (96, 96),
+        "crop_is_random": False,
+        "down_dims": (64, 128, 256),
+        "diffusion_step_embed_dim": 64,
+        "norm_min_range": 0.02,
+    },
 }
 TRAIN_PRESETS: dict[Preset, dict[str, Any]] = {
     "paper": {},
     "smoke": {"steps": 300, "batch_size": 16, "warmup_steps": 20, "save_every": 100, "log_every": 10, "lr": 1e-3},
+    "cpu": {
+        "steps": 8000,
+        "batch_size": 32,
+        "warmup_steps": 300,
+        "save_every": 2000,
+        "log_every": 50,
+        "lr": 1e-3,
+        "val_episodes": 2,
+        "val_every": 1000,
+    },
 }
 
 

@@ -11,8 +11,9 @@ pose and the force) so the whole path - store, windows, training, checkpoints - 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +53,14 @@ class WindowSource(Protocol):
 
     @property
     def variant(self) -> str: ...
+
+
+@runtime_checkable
+class BatchedWindowSource(WindowSource, Protocol):
+    """A :class:`WindowSource` that also serves whole batches: ``get_batch(indices)`` equals the default
+    collate of its items at ``indices``."""
+
+    def get_batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]: ...
 
 
 def _components(t_s: npt.NDArray[np.float64], rng: np.random.Generator) -> dict[str, npt.NDArray[np.float64]]:

@@ -56,7 +56,7 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.stats = dict(stats)
-        self.normalizer = Normalizer(stats, config.image_features, (STATE, ACTION))
+        self.normalizer = Normalizer(stats, config.image_features, (STATE, ACTION), config.norm_min_range)
         self.rgb_encoders = nn.ModuleList([RgbEncoder(config) for _ in config.image_features])
         self.unet = ConditionalUnet1d(config)
         self.noise_scheduler = make_scheduler(config, "DDPM")

@@ -20,13 +20,31 @@ def _key(name: str) -> str:
     return name.replace(".", "__")
 
 
+def widened_range(lo: Tensor, hi: Tensor, min_range: float) -> tuple[Tensor, Tensor]:
+    """``(lo, hi)`` with every component narrower than ``min_range`` widened about its centre to
+    ``min_range``: a component that is constant up to float noise (a top-down gripper's rotation entries,
+    spanning 1e-6) then normalises to about 0 instead of spreading its noise over the whole [-1, 1]."""
+    if min_range <= 0:
+        return lo, hi
+    mid = (lo + hi) / 2.0
+    half = torch.clamp((hi - lo) / 2.0, min=min_range / 2.0)
+    return mid - half, mid + half
+
+
 class Normalizer(nn.Module):
     """Holds per-feature statistics; ``normalize``/``unnormalize`` broadcast over leading axes.
 
-    Vectors: ``(..., D)``; images: ``(..., C, H, W)`` with statistics per channel.
+    Vectors: ``(..., D)`` min-max to [-1, 1], each component's range at least ``min_range`` (raw units;
+    0 keeps the plain min-max); images: ``(..., C, H, W)`` with statistics per channel.
     """
 
-    def __init__(self, stats: Mapping[str, Stats], image_features: tuple[str, ...], vector_features: tuple[str, ...]):
+    def __init__(
+        self,
+        stats: Mapping[str, Stats],
+        image_features: tuple[str, ...],
+        vector_features: tuple[str, ...],
+        min_range: float = 0.0,
+    ):
         super().__init__()
         self.image_features = tuple(image_features)
         self.vector_features = tuple(vector_features)
@@ -41,8 +59,11 @@ class Normalizer(nn.Module):
             self.register_buffer(f"{_key(name)}__std", std)
         for name in self.vector_features:
             s = stats[name]
-            self.register_buffer(f"{_key(name)}__min", torch.tensor(s.min, dtype=torch.float32))
-            self.register_buffer(f"{_key(name)}__max", torch.tensor(s.max, dtype=torch.float32))
+            lo, hi = widened_range(
+                torch.tensor(s.min, dtype=torch.float64), torch.tensor(s.max, dtype=torch.float64), min_range
+            )
+            self.register_buffer(f"{_key(name)}__min", lo.float())
+            self.register_buffer(f"{_key(name)}__max", hi.float())
 
     def _buf(self, name: str, what: str) -> Tensor:
         b: Tensor = getattr(self, f"{_key(name)}__{what}")

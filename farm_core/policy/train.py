@@ -23,7 +23,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import AbstractContextManager, ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +46,7 @@ from farm_core.policy.checkpoint import (
     save_training_checkpoint,
 )
 from farm_core.policy.config import PolicyConfig, TrainConfig
-from farm_core.policy.data import WindowSource
+from farm_core.policy.data import BatchedWindowSource, WindowSource
 from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.distributed import (
     DistributedContext,
@@ -59,6 +59,7 @@ from farm_core.policy.distributed import (
     wrap_data_parallel,
 )
 from farm_core.policy.ema import EMA
+from farm_core.policy.validation import chunk_error
 from farm_core.previous_runs import PREVIOUS_RUNS_DIR, archive_outputs
 
 log = logging.getLogger(__name__)
@@ -143,12 +144,17 @@ def draw_step(
     global_batch: int,
     rows: slice,
     image_hw: tuple[int, int] | None,
+    noise_draws: int = 1,
 ) -> StepDraws:
     """Draw the step's randomness for all ``global_batch`` rows (noise, then timesteps, in the order of
     :meth:`DiffusionPolicy.compute_loss`, then the crop offsets when ``image_hw`` is larger than the crop)
-    and keep ``rows``: a process gets the numbers its rows get in a one-process run of the global batch."""
-    noise = torch.randn((global_batch, config.horizon, config.action_dim), generator=generator)
-    timesteps = torch.randint(0, config.num_train_timesteps, (global_batch,), generator=generator).long()
+    and keep ``rows``: a process gets the numbers its rows get in a one-process run of the global batch.
+    With ``noise_draws`` K > 1 every row gets K noise samples and timesteps: ``noise (b * K, horizon,
+    action_dim)`` and ``timesteps (b * K,)``, row i's draws at ``i * K .. i * K + K - 1``."""
+    k = noise_draws
+    noise = torch.randn((global_batch, k, config.horizon, config.action_dim), generator=generator)
+    timesteps = torch.randint(0, config.num_train_timesteps, (global_batch, k), generator=generator).long()
+    noise, timesteps = noise[rows].flatten(0, 1), timesteps[rows].flatten(0, 1)
     crops: dict[str, tuple[Tensor, Tensor]] = {}
     if image_hw is not None and config.crop_is_random and tuple(config.crop_shape) != image_hw:
         (h, w), (ch, cw) = image_hw, config.crop_shape
@@ -156,7 +162,7 @@ def draw_step(
             top = torch.randint(0, h - ch + 1, (global_batch, config.n_obs_steps), generator=generator)
             left = torch.randint(0, w - cw + 1, (global_batch, config.n_obs_steps), generator=generator)
             crops[name] = (top[rows], left[rows])
-    return StepDraws(noise[rows], timesteps[rows], crops)
+    return StepDraws(noise, timesteps, crops)
 
 
 def crop_images(batch: Mapping[str, Tensor], draws: StepDraws, size: tuple[int, int]) -> dict[str, Tensor]:
@@ -181,7 +187,11 @@ def crop_images(batch: Mapping[str, Tensor], draws: StepDraws, size: tuple[int, 
 
 def diffusion_loss(policy: DiffusionPolicy, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
     """:meth:`DiffusionPolicy.compute_loss` with the noise and timesteps given instead of drawn: equal to
-    it when they are what it would draw (a test holds the two together)."""
+    it when they are what it would draw (a test holds the two together).
+
+    ``noise`` may hold K draws per row (``(B * K, horizon, A)``, row i's at ``i * K ..``, see
+    :func:`draw_step`): the observation features are computed once per row and denoising is trained on
+    all K, which multiplies the denoising signal per (costly) image encoding."""
     cfg = policy.config
     if batch[ACTION].shape[1] != cfg.horizon or batch[STATE].shape[1] != cfg.n_obs_steps:
         raise DataError(
@@ -191,12 +201,18 @@ def diffusion_loss(policy: DiffusionPolicy, batch: Mapping[str, Tensor], noise: 
     nb = policy.normalize_batch(batch)
     global_cond = policy.global_conditioning(nb)
     trajectory = nb[ACTION]
+    k = noise.shape[0] // trajectory.shape[0]
+    if k * trajectory.shape[0] != noise.shape[0]:
+        raise DataError(f"{noise.shape[0]} noise draws do not divide among {trajectory.shape[0]} rows")
+    if k > 1:
+        global_cond = global_cond.repeat_interleave(k, dim=0)
+        trajectory = trajectory.repeat_interleave(k, dim=0)
     noisy = policy.noise_scheduler.add_noise(trajectory, noise, timesteps)  # type: ignore[arg-type]
     pred = policy.unet(noisy, timesteps, global_cond)
     target = noise if cfg.prediction_type == "epsilon" else trajectory
     loss = torch.nn.functional.mse_loss(pred.float(), target, reduction="none")
     if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
-        loss = loss * (~batch["action_is_pad"]).unsqueeze(-1)
+        loss = loss * (~batch["action_is_pad"]).repeat_interleave(k, dim=0).unsqueeze(-1)
     return loss.mean()
 
 
@@ -240,6 +256,7 @@ class Trainer:
         resume: bool = True,
         dataset_path: str | None = None,
         distributed: DistributedContext | None = None,
+        val_dataset: WindowSource | None = None,
     ) -> None:
         if dataset.variant != policy_config.variant:
             raise ConfigurationError(
@@ -251,6 +268,8 @@ class Trainer:
         self.pcfg = policy_config
         self.tcfg = train_config
         self.dataset = dataset
+        #: held-out windows whose chunk error rank 0 logs every ``val_every`` steps (None: none)
+        self.val_dataset = val_dataset if val_dataset is not None and len(val_dataset) > 0 else None
         self.out_dir = Path(out_dir)
         self.dist = distributed if distributed is not None else context_from_env()
         self.device = resolve_device(device, self.dist)
@@ -352,14 +371,19 @@ class Trainer:
             num_samples=n_steps * self.tcfg.batch_size * world,
             generator=gen,
         )
-        loader: DataLoader[dict[str, torch.Tensor]] = DataLoader(
-            self.dataset,  # type: ignore[arg-type]
-            batch_sampler=ShardedBatchSampler(sampler, self.tcfg.batch_size, self.dist),
-            num_workers=self.tcfg.num_workers,
-            pin_memory=self.device.type == "cuda",
-            persistent_workers=False,
-        )
-        for batch in loader:
+        batch_sampler = ShardedBatchSampler(sampler, self.tcfg.batch_size, self.dist)
+        if self.tcfg.num_workers == 0 and isinstance(self.dataset, BatchedWindowSource):
+            # one gather per feature instead of per-item tensors and a collate (same batches)
+            source: Iterable[dict[str, torch.Tensor]] = (self.dataset.get_batch(b) for b in batch_sampler)
+        else:
+            source = DataLoader(
+                self.dataset,  # type: ignore[arg-type]
+                batch_sampler=batch_sampler,
+                num_workers=self.tcfg.num_workers,
+                pin_memory=self.device.type == "cuda",
+                persistent_workers=False,
+            )
+        for batch in source:
             yield {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def _step_inputs(self, batch: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor, Tensor]:
@@ -369,7 +393,9 @@ class Trainer:
         images = [batch[n] for n in self.pcfg.image_features if n in batch]
         hw = (int(images[0].shape[-2]), int(images[0].shape[-1])) if images else None
         gen = step_generator(self.tcfg.seed, self.step)
-        draws = draw_step(self.pcfg, gen, local * self.dist.world_size, self.dist.rows(local), hw)
+        draws = draw_step(
+            self.pcfg, gen, local * self.dist.world_size, self.dist.rows(local), hw, self.tcfg.noise_draws
+        )
         cropped = crop_images(batch, draws, self.pcfg.crop_shape) if draws.crops else dict(batch)
         return cropped, draws.noise.to(self.device), draws.timesteps.to(self.device)
 
@@ -425,6 +451,13 @@ class Trainer:
             "time_s": now - t0,
         }
 
+    def _validate(self, record: dict[str, Any]) -> None:
+        """Add the held-out chunk error of the EMA policy to ``record`` at ``val_every`` steps and at the end."""
+        if self.val_dataset is None or not (self.step % self.tcfg.val_every == 0 or self.step == self.tcfg.steps):
+            return
+        err = chunk_error(self.ema_policy, self.val_dataset)
+        record.update({f"val_chunk_{k}": v for k, v in err.to_dict().items()})
+
     def run(
         self,
         progress: bool = True,
@@ -468,6 +501,8 @@ class Trainer:
                 bar.update(1)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     record = self._record(window, grad_norm, t0, t_log)
+                    if main:
+                        self._validate(record)
                     if mf is not None:
                         mf.write(json.dumps(record) + "\n")
                         mf.flush()

@@ -56,6 +56,12 @@ def register(sub: Any) -> None:
     p.add_argument("--save-every", type=int_at_least(1), default=None, help="checkpoint every N steps (preset default)")
     p.add_argument("--log-every", type=int_at_least(1), default=None, help="metrics record every N steps (preset)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    p.add_argument(
+        "--val-episodes",
+        type=int_at_least(0),
+        default=None,
+        help="hold the dataset's last N episodes out and log the chunk error on them (preset default: cpu 2)",
+    )
     p.add_argument("--workers", type=int_at_least(0), default=None, help="data-loader worker processes (default 0)")
     p.add_argument("--mixed-precision", choices=("no", "bf16"), default=None, help="bf16 autocast (default: no)")
     p.add_argument(
@@ -74,10 +80,10 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=run)
 
 
-def _open_dataset(path: Path, n_obs_steps: int, horizon: int) -> Any:
-    from farm_core.datasets.training import WindowDataset
+def _open_dataset(path: Path, n_obs_steps: int, horizon: int, val_episodes: int) -> tuple[Any, Any]:
+    from farm_core.datasets.training import split_windows
 
-    return WindowDataset(path, obs_horizon=n_obs_steps, action_horizon=horizon)
+    return split_windows(path, n_obs_steps, horizon, val_episodes)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,8 +124,9 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         num_workers=args.workers,
         mixed_precision=args.mixed_precision,
+        val_episodes=args.val_episodes,
     )
-    dataset = _open_dataset(args.dataset, pcfg.n_obs_steps, pcfg.horizon)
+    dataset, val = _open_dataset(args.dataset, pcfg.n_obs_steps, pcfg.horizon, tcfg.val_episodes)
     trainer = Trainer(
         pcfg,
         tcfg,
@@ -129,6 +136,7 @@ def _train(args: argparse.Namespace) -> int:
         resume=not args.no_resume,
         dataset_path=str(Path(args.dataset).resolve()),
         distributed=ctx,
+        val_dataset=val,
     )
     if ctx.is_main and trainer.resumed_from is not None:
         sys.stderr.write(f"resuming from {trainer.resumed_from} (step {trainer.step})\n")
