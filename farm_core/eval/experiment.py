@@ -746,6 +746,11 @@ class ExperimentProfile:
     rollout_max_s: float | None = None
     seed: int = 0
     eval_seed: int = 1000
+    #: how rollouts step: "env" (one action per environment step) or "runner" (the deployment's policy
+    #: runner with its dual-mode controller at the tactile rate); ``eval_latency_s`` None: the chunk time
+    #: the policy measures on this machine
+    eval_mode: str = "env"
+    eval_latency_s: float | None = 0.0
 
     def __post_init__(self) -> None:
         bad_t = [t for t in self.tasks if t not in TASKS]
@@ -755,6 +760,8 @@ class ExperimentProfile:
             check_variant(v)
         if self.demos_per_task < 1 or self.rollouts < 1:
             raise ConfigurationError("a profile needs at least one demonstration per task and one rollout")
+        if self.eval_mode not in ("env", "runner"):
+            raise ConfigurationError(f"eval_mode must be 'env' or 'runner', got {self.eval_mode!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -780,6 +787,18 @@ PROFILES: dict[str, ExperimentProfile] = {
         rollouts=1,
         rollout_max_s=1.6,
     ),
+    # the whole experiment on a 2-core CPU in under 10 hours: more demonstrations than the paper's 30 (the
+    # CPU preset's small network needs them, docs/policies.md), its policy preset, 20 rollouts each on the
+    # deployment path (the policy runner, FEATS force, ArUco width, the chunk latency of this machine)
+    "cpu": ExperimentProfile(
+        name="cpu",
+        demos_per_task=60,
+        train_preset="cpu",
+        rollouts=20,
+        eval_seed=100_000,
+        eval_mode="runner",
+        eval_latency_s=None,
+    ),
 }
 
 
@@ -797,7 +816,15 @@ class ExperimentBackend(Protocol):
         ...
 
     def evaluate(
-        self, checkpoint: Path, task: str, n: int, seed: int, out_dir: Path, max_duration_s: float | None
+        self,
+        checkpoint: Path,
+        task: str,
+        n: int,
+        seed: int,
+        out_dir: Path,
+        max_duration_s: float | None,
+        mode: str = "env",
+        latency_s: float | None = 0.0,
     ) -> dict[str, Any]:
         """Evaluate a checkpoint (``farm eval``'s library path); returns :meth:`EvaluationResult.to_dict`."""
         ...
@@ -1039,7 +1066,14 @@ def run_experiment(
                 if eval_dir.exists():
                     shutil.rmtree(eval_dir)
                 r = backend.evaluate(
-                    train_dir, task, profile.rollouts, profile.eval_seed, eval_dir, profile.rollout_max_s
+                    train_dir,
+                    task,
+                    profile.rollouts,
+                    profile.eval_seed,
+                    eval_dir,
+                    profile.rollout_max_s,
+                    mode=profile.eval_mode,
+                    latency_s=profile.eval_latency_s,
                 )
                 keep = ("success_rate", "ci95", "w1_n", "w1_reason", "n", "failures", "outcomes")
                 return {"task": task, "variant": variant, "dir": str(eval_dir), **{k: r.get(k) for k in keep}}

@@ -27,9 +27,25 @@ class SimBackend:
         return record_expert_demos(plan, out_dir, settings, rig_name=rig_name, progress=self.progress)
 
     def evaluate(
-        self, checkpoint: Path, task: str, n: int, seed: int, out_dir: Path, max_duration_s: float | None
+        self,
+        checkpoint: Path,
+        task: str,
+        n: int,
+        seed: int,
+        out_dir: Path,
+        max_duration_s: float | None,
+        mode: str = "env",
+        latency_s: float | None = 0.0,
     ) -> dict[str, Any]:
         result = evaluate_checkpoint(
-            checkpoint, task, n, seed, out=out_dir, max_duration_s=max_duration_s, device=self.device
+            checkpoint,
+            task,
+            n,
+            seed,
+            out=out_dir,
+            max_duration_s=max_duration_s,
+            device=self.device,
+            mode=mode,
+            latency_s=latency_s,
         )
         return result.to_dict()

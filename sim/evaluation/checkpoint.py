@@ -136,7 +136,7 @@ def evaluate_checkpoint(
     plots: bool = True,
     on_rollout: Callable[[RolloutRecord], None] | None = None,
     mode: str = "env",
-    latency_s: float = 0.0,
+    latency_s: float | None = 0.0,
 ) -> EvaluationResult:
     """``rollouts`` rollouts of ``checkpoint`` on ``task`` from ``seed`` (see the module docstring); with
     ``out`` the evaluation folder (traces, plots, ``summary.json``, ``evaluation.json``).
@@ -144,7 +144,7 @@ def evaluate_checkpoint(
     ``mode``: ``"env"`` steps the task environment one action per dataset step (its own gripper
     controller in the variant's scheme); ``"runner"`` runs the policy runner in stepped mode
     (:func:`~sim.evaluation.runner.run_runner_rollouts`, chunks released ``latency_s`` after their
-    observation)."""
+    observation; None: after the chunk time this policy measures on this machine, as a deployment sees)."""
     preload_policy_stack()  # before the simulator renders (see its docstring)
     _check(task, rollouts, mode)
     s = _setup(checkpoint, task, demos, device, force_source, width_source)
@@ -157,7 +157,13 @@ def evaluate_checkpoint(
     cfg = rollout_config_for(s.info, s.ctx.dt_s, max_duration_s)
     t0 = time.perf_counter()
     runner_stats: list[dict[str, Any]] = []
+    latency_info: dict[str, Any] = {}
     if mode == "runner":
+        from farm_core.policy.timing import chunk_latency_s
+
+        latency_info["latency"] = "measured" if latency_s is None else "given"
+        latency_s = chunk_latency_s(s.policy) if latency_s is None else latency_s
+        latency_info["latency_s"] = round(latency_s, 4)
         plan = RunnerRollouts(task, s.info, adapter, s.ctx.dt_s, max_duration_s, latency_s, s.feats)
         records = run_runner_rollouts(plan, s.policy, rollouts, seed, on_rollout, runner_stats)
         result = evaluation_result(
@@ -180,6 +186,7 @@ def evaluate_checkpoint(
             progress=on_rollout,
         )
     result.extra.update(_extra(s, adapter, mode, runner_stats))
+    result.extra.update(latency_info)
     result.extra["wall_s"] = round(time.perf_counter() - t0, 3)
     if out is not None:
         write_json(Path(out) / "evaluation.json", result.to_dict())

@@ -105,3 +105,44 @@ def test_restart_discards_only_an_experiment_folder(tmp_path: Path) -> None:
     assert not (exp / "datasets").exists() and not (exp / "manifest.json").exists()
     assert (exp / "notes.txt").read_text() == "mine"  # other files are left alone
     reset_experiment(tmp_path / "empty")  # nothing there: nothing to refuse
+
+
+#: the cpu profile's pipeline at the smallest size: every task, the FARM variant, two training steps of the
+#: cpu preset's network, one rollout on the deployment path (runner mode, measured chunk latency)
+TINY_CPU = replace(
+    get_profile("cpu"),
+    name="tiny-cpu",
+    variants=("farm",),
+    demos_per_task=1,
+    demo_max_s=1.2,
+    train_steps=2,
+    train_batch_size=4,
+    rollouts=1,
+    rollout_max_s=0.3,
+)
+
+
+def test_the_cpu_profile_trains_and_rolls_out_every_task_and_resumes(tmp_path: Path) -> None:
+    from sim.evaluation import SimBackend
+
+    torch.set_num_threads(1)
+    assert TINY_CPU.train_preset == "cpu" and TINY_CPU.eval_mode == "runner" and TINY_CPU.eval_latency_s is None
+    out = tmp_path / "exp"
+    backend = SimBackend(device="cpu")
+
+    def interrupt_after_the_plant_policy(name: str, status: str) -> None:
+        if name == "train/plant/farm":
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_experiment(TINY_CPU, out, backend, device="cpu", on_stage=interrupt_after_the_plant_policy)
+    res = run_experiment(TINY_CPU, out, backend, device="cpu")
+    assert res.skipped == ["record/plant", "build/plant/farm", "train/plant/farm"]
+    assert [r["task"] for r in res.results] == ["plant", "grape", "screw"]
+    for task in ("plant", "grape", "screw"):
+        ev = json.loads((out / "eval" / task / "farm" / "evaluation.json").read_text())
+        assert ev["n"] == 1 and len(ev["outcomes"]) == 1  # the rollout ran to its end
+        assert ev["mode"] == "runner" and ev["latency"] == "measured"
+        assert 0 < ev["latency_s"] < 30
+        cfg = json.loads((out / "train" / task / "farm" / "checkpoints" / "step-0000002" / "config.json").read_text())
+        assert cfg["policy"]["norm_min_range"] > 0 and cfg["policy"]["crop_is_random"] is False

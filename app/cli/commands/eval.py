@@ -34,6 +34,11 @@ from sim.evaluation import MODES, evaluate_checkpoint
 from sim.tasks.registry import TASK_NAMES
 
 
+def latency_arg(text: str) -> float | None:
+    """``--latency``: seconds (>= 0), or ``measured`` (None)."""
+    return None if text.strip().lower() == "measured" else non_negative_float(text)
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("eval", help="evaluate a policy checkpoint on a simulated task")
     p.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder or `farm train` output folder")
@@ -57,7 +62,10 @@ def register(sub: Any) -> None:
         help="env: one action per task-environment step; runner: the policy runner in stepped mode",
     )
     p.add_argument(
-        "--latency", type=non_negative_float, default=0.0, help="runner mode: simulated inference latency (s)"
+        "--latency",
+        type=latency_arg,
+        default=0.0,
+        help="runner mode: inference latency (s), or 'measured': the policy's own chunk time on this machine",
     )
     p.add_argument("--threads", type=int_at_least(1), default=None, help="torch CPU threads (default: torch's own)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
