@@ -29,6 +29,7 @@ from farm_core.recording.summary import episode_summary
 from farm_core.rig import Rig, load_rig_config
 from sim.devices import SimCamera, SimPose, SimTactile
 from sim.rig import SimRigSettings, default_tactile_renderer, parse_sim_settings
+from sim.scene_poses import SimScenePoses
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.registry import task_entry
 
@@ -55,6 +56,8 @@ def sim_recording_rig(env: TaskEnv, settings: SimRigSettings) -> Rig:
         pose=SimPose("sim.pose", world, rate_hz=settings.pose_rate_hz, noise_std_m=settings.pose_noise_std_m),
         gripper=env.gripper,
         is_sim=True,
+        estop=world,
+        scene=SimScenePoses(world),
         extras={"world": world},
     )
     rig.connect()

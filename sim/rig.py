@@ -21,8 +21,9 @@ Settings (all optional; unknown fields fail naming the field)::
     rigid_body_in_ee_xyz_rpy = [0, 0, 0, 0, 0, 0]    #   T_tracker_base @ T_base_ee @ T_ee_body
     arm_max_force_n = 80.0
 
-The world is returned in ``rig.extras["world"]``. With ``realtime = true`` connecting the first device
-starts the world's real-time thread and disconnecting the last one stops it.
+The world is returned in ``rig.extras["world"]``; it is the rig's emergency stop (``rig.estop``) and, through
+:class:`sim.scene_poses.SimScenePoses`, its scene-pose source (``rig.scene``). With ``realtime = true``
+connecting the first device starts the world's real-time thread and disconnecting the last one stops it.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from farm_core.rig.rig import Rig
 from sim.contact import TactileRenderer
 from sim.devices import ArmLimits, SimArm, SimCamera, SimGripper, SimPose, SimTactile, pose_from_xyz_rpy
 from sim.models.umi import GripperModelConfig
+from sim.scene_poses import SimScenePoses
 from sim.world import XL430_PROFILE_VELOCITY_TICKS_S, SimWorld, WorldConfig
 
 log = logging.getLogger(__name__)
@@ -116,6 +118,8 @@ def build_sim_rig(name: str, settings: dict[str, Any]) -> Rig:
         gripper=SimGripper(f"{name}.gripper", world, rate_hz=s.gripper_rate_hz),
         arm=SimArm(f"{name}.arm", world, rate_hz=s.arm_rate_hz, limits=ArmLimits(max_force_n=s.arm_max_force_n)),
         is_sim=True,
+        estop=world,
+        scene=SimScenePoses(world),
         extras={"world": world, "settings": s},
     )
     if s.realtime:

@@ -49,7 +49,10 @@ from websockets.asyncio.client import ClientConnection, connect
 from app.bench.stream_delivery import delivery_in_window, match_arrivals
 from app.cli.arguments import non_negative_float
 from app.cli.output import progress
-from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime
+from app.live.config import LiveViewConfig
+from app.live.runtime_view import RigOnlyRuntime
+from app.live.streams import IMAGE_STREAMS
+from app.live.view import LiveView
 from farm_core.errors import CommunicationError, DeviceError
 from farm_core.eval.episode import EpisodeHook, EpisodeLoop
 from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
@@ -253,7 +256,7 @@ def image_arrivals(
     view: LiveView,
 ) -> tuple[dict[str, list[tuple[int, int]]], Callable[[dict[str, Any], int], None]]:
     """Per stream, the image updates received as ``(arrival host ns, key)`` (the key as the view computes
-    it, :class:`app.live.view.SentImage`), and the client callback that fills them."""
+    it, :class:`app.live.streams.SentImage`), and the client callback that fills them."""
     uuids = {h._impl.uuid: name for name, h in view.image_handles().items()}
     arrivals: dict[str, list[tuple[int, int]]] = {k: [] for k in IMAGE_STREAMS}
 
@@ -571,9 +574,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 device = rig.camera if name == "wrist" else rig.tactile
                 assert device is not None
                 period_ns = round(1e9 / device.rate_hz)  # the simulated publisher's own period
-                with view._lock:  # the view is still streaming
-                    sends = list(view.stats[name].sends)
-                    unchanged = list(view.stats[name].unchanged)
+                sends, unchanged = view.streams.recent(name)  # copied: the view is still streaming
                 matching = match_arrivals(sends, arrivals[name])
                 # the window's samples: captured from the start on, and a period before the end at the latest
                 # (so the last one was certainly captured while the bench measured)

@@ -1,6 +1,6 @@
 """Which image updates of a live-view stream reached a client, when, and at what rate.
 
-The view records every update it queues (:class:`app.live.view.SentImage`: when, the sample's capture time
+The view records every update it queues (:class:`app.live.streams.SentImage`: when, the sample's capture time
 on the host and on the device clock, and a key of the encoded image); a client records when each update
 arrived and the key of the image it carried. :func:`match_arrivals` pairs the two, so every received image
 is traced to the sample it shows. :func:`delivery_in_window` then counts, on the source's own frame grid,
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.live.view import SentImage
+from app.live.streams import SentImage
 
 
 @dataclass(frozen=True)

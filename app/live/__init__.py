@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from app.live.view import LiveView, LiveViewConfig, RigOnlyRuntime, RuntimeView
+from app.live.config import LiveViewConfig
+from app.live.runtime_view import RigOnlyRuntime, RuntimeView
+from app.live.view import LiveView
 
 
 def attach(runtime: RuntimeView, settings: Any) -> LiveView:

@@ -272,11 +272,10 @@ class LabRuntime:
         rig = self.rig
         if rig is None:
             return
-        world = rig.extras.get("world") if rig.is_sim else None
-        fast = getattr(world, "emergency_stop", None)
-        if callable(fast):
-            # the simulated rig stops without waiting for its physics step lock (held through renders)
-            fast()
+        if rig.estop is not None:
+            # a rig that can stop without waiting (the simulated one: for its physics step lock, held through
+            # renders) does so first
+            rig.estop.emergency_stop()
 
         def run() -> None:
             if rig.gripper is not None and rig.gripper.connected:

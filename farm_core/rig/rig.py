@@ -12,6 +12,7 @@ from farm_core.clock import Clock, MonotonicClock
 from farm_core.devices.base import Device
 from farm_core.devices.interfaces import Arm, Camera, Gripper, PoseTracker, TactileSensor
 from farm_core.errors import ConfigurationError
+from farm_core.rig.capabilities import EmergencyStop, ScenePoseSource
 from farm_core.rig.config import RigConfig, load_rig_config
 from farm_core.rig.registry import SIM_RIG_FACTORY, driver_factory, resolve
 
@@ -20,7 +21,9 @@ from farm_core.rig.registry import SIM_RIG_FACTORY, driver_factory, resolve
 class Rig:
     """The devices of one rig. Any device may be absent (a recording rig has no arm, say).
 
-    ``extras`` carries implementation objects a caller may need (the simulated world, for instance).
+    ``estop`` and ``scene`` are the rig's typed capabilities (:mod:`farm_core.rig.capabilities`; None: it
+    has none). ``extras`` carries implementation objects a caller may need (the simulated world, for
+    instance); new code asks for a capability instead.
     """
 
     name: str
@@ -31,6 +34,8 @@ class Rig:
     gripper: Gripper | None = None
     arm: Arm | None = None
     is_sim: bool = False
+    estop: EmergencyStop | None = None
+    scene: ScenePoseSource | None = None
     extras: dict[str, Any] = field(default_factory=dict)
 
     def devices(self) -> dict[str, Device[Any]]:

@@ -97,7 +97,8 @@ def test_the_gelsight_driver_loads_its_reference_from_the_rig_settings(tmp_path:
 
 
 def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_pattern(tmp_path: Path) -> None:
-    from app.live.view import LiveView, LiveViewConfig, RigOnlyRuntime, default_feats_weights
+    from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
+    from app.live.force_worker import default_feats_weights
     from farm_core.force.pipeline import TactileForcePipeline
     from farm_core.recording.derived import feats_force_stream
     from farm_core.rig import RigConfig, build_rig
@@ -137,10 +138,10 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
     rig = build_rig(RigConfig(name="sim", kind="sim", sim={"realtime": True, "camera_width": 160, "camera_height": 90}))
     view = LiveView(RigOnlyRuntime(rig), LiveViewConfig(port=0, feats_weights=default_feats_weights()))
     try:
-        view._load_feats()  # what the view's loader thread runs
+        view.force.load_feats()  # what the view's loader thread runs
         g, fz, source = view.force_of(frame, SimpleNamespace(tactile=sensor))  # type: ignore[arg-type]
         assert source == "feats" and g is not None and np.allclose(g, grid) and fz == pytest.approx(grid[2].sum())
-        assert list(view._sensor_pipelines) == [ref.digest]
+        assert list(view.force.sensor_pipelines) == [ref.digest]
         g_rig, _, _ = view.force_of(frame, rig)  # the simulated sensor has no reference of its own
         assert g_rig is not None and np.allclose(g_rig, shipped(frame).estimate.grid_n)
     finally:

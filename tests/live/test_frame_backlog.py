@@ -98,7 +98,7 @@ def test_the_view_estimates_every_frame_of_a_burst_in_which_one_estimate_ran_lon
     """One estimate takes 2.5 frame periods (a busy core), the rest a quarter of one: with a wait of three
     periods every frame's force is shown, in capture order; with no wait a frame that arrived during the
     long estimate gives way to the next one, as the view did before it kept a backlog."""
-    from app.live.view import LiveView, LiveViewConfig, RigOnlyRuntime
+    from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
     from farm_core.devices.samples import TactileFrame
 
     period_s = 0.04
@@ -125,14 +125,14 @@ def test_the_view_estimates_every_frame_of_a_burst_in_which_one_estimate_ran_lon
             RigOnlyRuntime(None), LiveViewConfig(port=0, feats_max_wait_s=max_wait_s), force_pipeline=SlowOnce()
         )
         shown: list[int] = []
-        view._apply_force = lambda rig, frame, *rest: shown.append(frame.t_ns)  # type: ignore[method-assign]
+        view.force.show = lambda rig, frame, *rest: shown.append(frame.t_ns)
         rig = SimpleNamespace(tactile=None)  # no sensor of its own marker reference
         try:
             image = np.zeros((8, 8, 3), np.uint8)
             t0 = time.monotonic()
             for i in range(6):
                 time.sleep(max(0.0, t0 + i * period_s - time.monotonic()))  # a 25 Hz sensor's schedule
-                view._queue_estimate(rig, TactileFrame(t_ns=i, image=image))  # type: ignore[arg-type]
+                view.force.queue(rig, TactileFrame(t_ns=i, image=image))  # type: ignore[arg-type]
             deadline = time.monotonic() + 5.0
             while len(shown) + view.feats_skipped < 6 and time.monotonic() < deadline:
                 time.sleep(0.01)

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from app.bench.stream import ViserClient, image_arrivals
-from app.live.view import IMAGE_STREAMS, LiveView, LiveViewConfig, RigOnlyRuntime, T_to_wxyz_pos
+from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
+from app.live.poses import T_to_wxyz_pos
+from app.live.streams import IMAGE_STREAMS
 from app.services.adapters import RecordingRequest
 from app.services.lab_runtime import EpisodeEnd, LabRuntime
 from farm_core.recording import read_episode
@@ -117,7 +119,7 @@ def test_five_image_streams_reach_a_websocket_client(rig: Rig, tmp_path: Path, r
 
 
 def test_default_weights_path_is_the_estimators() -> None:
-    from app.live.view import default_feats_weights
+    from app.live.force_worker import default_feats_weights
     from farm_core.force.estimator import SIM_WEIGHTS
 
     assert default_feats_weights() == SIM_WEIGHTS
@@ -163,7 +165,7 @@ def test_recording_by_hand_in_simulation(tmp_path: Path) -> None:
         except AssertionError as err:
             raise AssertionError(
                 f"{err}: gripper at {world.ee_pose()[:3, 3]}, target {world.ee_target()[:3, 3]}, gizmo at "
-                f"{T1[:3, 3]}; view: {view._hand_md.content!r}; arm error {rig.arm.error}"
+                f"{T1[:3, 3]}; view: {view.hand.message!r}; arm error {rig.arm.error}"
             ) from err
         _wait(lambda: abs(world.finger_gap_m() - 0.030) < 0.003, 60, "the fingers to close to 30 mm")
         # the nudge buttons move the target by one step (the keyboard-free way to make small moves)
@@ -243,7 +245,7 @@ def test_hand_control_ends_when_the_gripper_fails_and_the_images_keep_flowing(tm
         assert rig is not None and rig.gripper is not None
         rig.gripper.disconnect()
         _wait(lambda: not view.hand_control, 10, "the refused command to switch hand control off")
-        assert str(view._hand_md.content).startswith("hand control stopped:"), view._hand_md.content
+        assert view.hand.message.startswith("hand control stopped:"), view.hand.message
         before = len(arrivals["normal_z"])
         time.sleep(2.0)
         after = len(arrivals["normal_z"])
@@ -304,11 +306,11 @@ def test_force_estimates_are_shown_in_capture_order_per_rig(monkeypatch: pytest.
 
     view = LiveView(RigOnlyRuntime(None), LiveViewConfig(port=0, use_feats=False))
     shown: list[tuple[str, int]] = []
-    monkeypatch.setattr(view, "_apply_force", lambda rig, frame, *rest: shown.append((rig, frame.t_ns)))
+    monkeypatch.setattr(view.force, "show", lambda rig, frame, *rest: shown.append((rig, frame.t_ns)))
     try:
         lab, rollout = "lab rig", "rollout rig"
         for rig, t_ns in ((lab, 80), (lab, 40), (lab, 120), (rollout, 5), (rollout, 45), (lab, 200)):
-            view._apply_in_order(rig, TactileFrame(t_ns=t_ns, image=None), None, None, "none")  # type: ignore[arg-type]
+            view.force.apply_in_order(rig, TactileFrame(t_ns=t_ns, image=None), None, None, "none")  # type: ignore[arg-type]
         assert shown == [(lab, 80), (lab, 120), (rollout, 5), (rollout, 45), (lab, 200)]
         assert view.feats_skipped == 1
     finally:
@@ -331,16 +333,17 @@ def test_a_new_image_whose_encoding_equals_the_shown_one_counts_as_unchanged(res
         nudged = grey.copy()
         nudged[20, 30, 1] += 1
         clock = MonotonicClock()
-        assert view._push(view._wrist, "wrist", grey, clock.now_ns(), clock)
-        first = view._wrist._data
+        assert view.streams.push("wrist", grey, clock.now_ns(), clock)
+        first = view.streams.handles["wrist"]._data
 
         # before the next sample, as a camera's period leaves (viser replaces an update not yet sent)
         def arrived() -> int:  # updates carrying those bytes (the panel's own first image differs)
             return sum(1 for _t, k in arrivals["wrist"] if k == hash(first))
 
         _wait(lambda: arrived() == 1, 10, "the first image")
-        assert view._push(view._wrist, "wrist", nudged, clock.now_ns(), clock) is resend_unchanged
-        assert view._wrist._data == first  # the precondition: the two frames' JPEGs are the same bytes
+        assert view.streams.push("wrist", nudged, clock.now_ns(), clock) is resend_unchanged
+        # the precondition: the two frames' JPEGs are the same bytes
+        assert view.streams.handles["wrist"]._data == first
         sends = view.stats["wrist"].sends
         if resend_unchanged:
             assert [s.key for s in sends] == [hash(first)] * 2

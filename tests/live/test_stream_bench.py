@@ -8,7 +8,7 @@ import argparse
 import pytest
 
 from app.bench import stream as stream_bench
-from app.live.view import IMAGE_STREAMS
+from app.live.streams import IMAGE_STREAMS
 from farm_core.errors import CommunicationError, DeviceError
 from farm_core.force.estimator import feats_device
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from app.bench.stream_delivery import Matching, Run, delivery_in_window, frame_window, match_arrivals
-from app.live.view import SentImage
+from app.live.streams import SentImage
 
 MS = 1_000_000
 PERIOD = 40 * MS  # the tactile sensor's 25 Hz

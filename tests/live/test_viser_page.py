@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 from playwright.sync_api import sync_playwright
 
-from app.live.view import LiveView, LiveViewConfig, RigOnlyRuntime
+from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
 from farm_core.rig import Rig, RigConfig, build_rig
 
 pytestmark = pytest.mark.browser
