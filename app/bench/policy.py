@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from farm_core.errors import ConfigurationError
+from farm_core.policy.config import PRESETS
 
 #: LeRobot peer, run by ``--peer-python`` with a JSON argument: prints ``@@{json}`` lines; answers the
 #: commands ``{"cmd": "chunk"}`` and ``{"cmd": "train", "batch": B}`` read one per line from stdin
@@ -109,7 +110,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--variant", default="farm", help="policy variant (farm: two image inputs)")
-    parser.add_argument("--preset", default="paper", choices=("paper", "smoke"), help="network size")
+    parser.add_argument("--preset", default="paper", choices=PRESETS, help="network size")
     parser.add_argument("--no-cuda", action="store_true", help="skip the GPU measurement even when one is present")
 
 

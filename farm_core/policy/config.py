@@ -172,12 +172,13 @@ POLICY_PRESETS: dict[Preset, dict[str, Any]] = {
     },
     "cpu": {
         "vision_backbone": "tiny",
-        "tiny_channels": (32, 64, 64),
-        "spatial_softmax_num_keypoints": 16,
+        "tiny_channels": (16, 32, 32),
+        "spatial_softmax_num_keypoints": 8,
         "crop_shape": (96, 96),
         "crop_is_random": False,
         "down_dims": (64, 128, 256),
         "diffusion_step_embed_dim": 64,
+        "prediction_type": "sample",
         "norm_min_range": 0.02,
     },
 }
@@ -188,10 +189,10 @@ TRAIN_PRESETS: dict[Preset, dict[str, Any]] = {
         "steps": 8000,
         "batch_size": 32,
         "warmup_steps": 300,
-        "save_every": 2000,
+        "save_every": 1000,
         "log_every": 50,
         "lr": 1e-3,
-        "val_episodes": 2,
+        "val_episodes": 4,
         "val_every": 1000,
     },
 }

@@ -120,3 +120,63 @@ def test_a_gathered_batch_equals_the_collated_items(tmp_path: Path) -> None:
             assert batch[key].dtype == value.dtype and torch.equal(batch[key], value), key
         with pytest.raises(IndexError):
             ds.get_batch([len(ds)])
+
+
+def test_k_noise_draws_per_window_equal_the_loss_of_the_window_repeated_k_times(tmp_path: Path) -> None:
+    from farm_core.policy.train import diffusion_loss, draw_step, step_generator
+
+    path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
+    ds = WindowDataset(path, 2, 32)
+    pcfg = policy_config_from_features("farm", ds.features, "cpu", tiny_channels=(8, 16), down_dims=(16, 32, 64))
+    policy = DiffusionPolicy(pcfg, ds.stats).eval()
+    batch = ds.get_batch([0, 7, 30])
+    draws = draw_step(pcfg, step_generator(0, 5), 3, slice(0, 3), None, noise_draws=4)
+    assert draws.noise.shape == (12, 32, pcfg.action_dim) and draws.timesteps.shape == (12,)
+    once = diffusion_loss(policy, batch, draws.noise, draws.timesteps)
+    repeated = {k: v.repeat_interleave(4, dim=0) for k, v in batch.items()}
+    assert torch.allclose(once, diffusion_loss(policy, repeated, draws.noise, draws.timesteps), atol=1e-6)
+    # one draw per window is the plain step's randomness
+    single = draw_step(pcfg, step_generator(0, 5), 3, slice(0, 3), None)
+    assert single.noise.shape == (3, 32, pcfg.action_dim)
+
+
+def test_farm_train_sets_policy_fields_and_holds_episodes_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli.main import main
+
+    ds_path = write_synthetic_dataset(tmp_path / "ds", "force-aware", 3, 12)
+    out = tmp_path / "run"
+    argv = ["train", "--variant", "force-aware", "--dataset", str(ds_path), "--out", str(out), "--no-progress"]
+    small = ["--set", "tiny_channels=[8,16]", "--set", "down_dims=[16,32,64]", "--set", "num_inference_steps=2"]
+    assert (
+        main(
+            [
+                *argv,
+                "--preset",
+                "cpu",
+                *small,
+                "--steps",
+                "2",
+                "--batch-size",
+                "2",
+                "--val-episodes",
+                "1",
+                "--log-every",
+                "1",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["preset"] == "cpu" and result["step"] == 2
+    cfg = json.loads((out / "checkpoints" / "step-0000002" / "config.json").read_text())
+    assert cfg["policy"]["down_dims"] == [16, 32, 64] and cfg["policy"]["prediction_type"] == "sample"
+    records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert records[-1]["val_chunk_n_windows"] == 12  # the third episode's windows
+    # a field the configuration does not have is refused before anything is written
+    bad = tmp_path / "bad"
+    argv_bad = ["train", "--variant", "force-aware", "--dataset", str(ds_path), "--out", str(bad)]
+    assert main([*argv_bad, "--set", "no_such_field=1"]) == 2
+    assert "no_such_field" in capsys.readouterr().err and not bad.exists()

@@ -55,6 +55,16 @@ def register(sub: Any) -> None:
     p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (preset default)")
     p.add_argument("--save-every", type=int_at_least(1), default=None, help="checkpoint every N steps (preset default)")
     p.add_argument("--log-every", type=int_at_least(1), default=None, help="metrics record every N steps (preset)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        type=policy_override,
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a field of the preset's policy configuration (a JSON value: --set prediction_type=sample "
+        "--set down_dims=[64,128,256]); repeatable",
+    )
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument(
         "--val-episodes",
@@ -78,6 +88,18 @@ def register(sub: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
+
+
+def policy_override(text: str) -> tuple[str, Any]:
+    """``--set FIELD=VALUE``: the value as JSON (numbers, lists, true/false), else as a string."""
+    field, sep, value = text.partition("=")
+    if not sep or not field.strip():
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, not {text!r}")
+    try:
+        parsed: Any = json.loads(value)
+    except ValueError:
+        parsed = value
+    return field.strip(), parsed
 
 
 def _open_dataset(path: Path, n_obs_steps: int, horizon: int, val_episodes: int) -> tuple[Any, Any]:
@@ -113,7 +135,7 @@ def _train(args: argparse.Namespace) -> int:
             f"dataset {args.dataset} is a '{store.variant}' dataset, not '{args.variant}': "
             f"pass --variant {store.variant} or build a {args.variant} dataset"
         )
-    pcfg = policy_config_from_features(args.variant, store.features, args.preset)
+    pcfg = policy_config_from_features(args.variant, store.features, args.preset, **dict(args.overrides))
     tcfg = train_config_for_preset(
         args.preset,
         steps=args.steps,
