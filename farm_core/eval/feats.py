@@ -30,9 +30,9 @@ def rollout_force_estimator() -> dict[str, Any]:
 
 def feats_grid_fn(recorded: Mapping[str, Any] | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """Tactile image -> FEATS grid for the rollouts; warns when ``recorded`` (the demonstrations' force
-    estimator, :attr:`farm_core.eval.experiment.DemoContext.force_estimator`) names other weights."""
+    estimator, :attr:`farm_core.eval.demos.DemoContext.force_estimator`) names other weights."""
     from farm_core.devices.samples import TactileFrame
-    from farm_core.eval.experiment import force_estimator_mismatch
+    from farm_core.eval.demos import force_estimator_mismatch
 
     try:
         from farm_core.force.pipeline import TactileForcePipeline

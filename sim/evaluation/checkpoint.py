@@ -21,22 +21,18 @@ from pathlib import Path
 from typing import Any
 
 from farm_core.errors import ConfigurationError
-from farm_core.eval.experiment import (
-    CheckpointInfo,
-    DemoContext,
+from farm_core.eval.checkpoints import CheckpointInfo, checkpoint_info
+from farm_core.eval.demos import DemoContext, demo_context
+from farm_core.eval.evaluation import (
     EvaluationResult,
-    MemoGrid,
-    ObservationConfig,
-    PolicyObservationAdapter,
-    checkpoint_info,
-    demo_context,
     evaluate_policy,
     evaluation_result,
-    preload_policy_stack,
     rollout_config_for,
     write_json,
 )
+from farm_core.eval.experiment import preload_policy_stack
 from farm_core.eval.feats import feats_grid_fn, rollout_force_estimator
+from farm_core.eval.observation import MemoGrid, ObservationConfig, PolicyObservationAdapter
 from farm_core.eval.records import RolloutRecord
 from farm_core.eval.rollouts import default_force
 from sim.evaluation.env import make_env_factory

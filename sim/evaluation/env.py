@@ -9,7 +9,8 @@ import numpy as np
 
 from farm_core.datasets.schema import Variant
 from farm_core.errors import ConfigurationError
-from farm_core.eval.experiment import ObservationConfig, VariantActionEnv
+from farm_core.eval.actions import VariantActionEnv
+from farm_core.eval.observation import ObservationConfig
 from sim.rig import default_tactile_renderer
 from sim.tasks.env import EnvConfig, Scheme, TaskEnv
 from sim.tasks.registry import task_entry

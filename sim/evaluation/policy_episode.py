@@ -6,17 +6,12 @@ from pathlib import Path
 from typing import Any
 
 from farm_core.errors import ConfigurationError
-from farm_core.eval.experiment import (
-    CheckpointInfo,
-    DemoContext,
-    ObservationConfig,
-    PolicyObservationAdapter,
-    checkpoint_info,
-    demo_context,
-    preload_policy_stack,
-    rollout_config_for,
-)
+from farm_core.eval.checkpoints import CheckpointInfo, checkpoint_info
+from farm_core.eval.demos import DemoContext, demo_context
+from farm_core.eval.evaluation import rollout_config_for
+from farm_core.eval.experiment import preload_policy_stack
 from farm_core.eval.feats import feats_grid_fn
+from farm_core.eval.observation import ObservationConfig, PolicyObservationAdapter
 from farm_core.eval.rollouts import run_rollout
 from sim.evaluation.env import ENV_SCHEME, SimEvalEnv, variant_env
 from sim.tasks.env import TaskEnv

@@ -30,7 +30,8 @@ from farm_core.control.runner import (
     ground_truth_force,
 )
 from farm_core.devices.samples import TactileFrame
-from farm_core.eval.experiment import CheckpointInfo, MemoGrid, PolicyObservationAdapter
+from farm_core.eval.checkpoints import CheckpointInfo
+from farm_core.eval.observation import MemoGrid, PolicyObservationAdapter
 from farm_core.eval.records import RolloutRecord, peak_force
 from farm_core.rig.rig import Rig
 from sim.contact import TactileRenderer

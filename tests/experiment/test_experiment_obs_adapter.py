@@ -9,12 +9,12 @@ import farm_core.policy.train  # noqa: F401  (before any MuJoCo render: see prel
 from farm_core.datasets import build
 from farm_core.datasets.schema import ACTION, FORCE_IMAGE, IMAGE, STATE, TACTILE_IMAGE, VARIANTS, variant_schema
 from farm_core.errors import DataError
-from farm_core.eval.experiment import (
+from farm_core.eval.actions import VariantActionEnv
+from farm_core.eval.observation import (
     CAMERA_JPEG_QUALITY,
     TACTILE_JPEG_QUALITY,
     ObservationConfig,
     PolicyObservationAdapter,
-    VariantActionEnv,
 )
 from farm_core.recording.channels import decode_jpeg, encode_jpeg
 from farm_core.recording.recorder import RecorderConfig
@@ -120,7 +120,7 @@ def test_adapter_on_the_simulated_task_environment(variant: str) -> None:
 def test_feats_force_is_estimated_once_per_frame_for_features_and_measurement() -> None:
     """With FEATS-sourced demonstrations the policy's force features and the rollout's force measurement
     come from one estimate of the same tactile frame."""
-    from farm_core.eval.experiment import MemoGrid
+    from farm_core.eval.observation import MemoGrid
 
     calls: list[int] = []
 

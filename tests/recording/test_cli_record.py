@@ -85,7 +85,7 @@ def test_record_expert_then_build_and_export(tmp_path: Path, capsys: pytest.Capt
     assert ds.n_steps == built["n_steps"] >= 22
     assert ds.source_episodes[0]["derived"] == meta.derived  # the dataset keeps what computed force and width
     # an evaluation that estimates the rollouts' force with other weights says so
-    from farm_core.eval.experiment import demo_context, force_estimator_mismatch
+    from farm_core.eval.demos import demo_context, force_estimator_mismatch
 
     recorded = demo_context(tmp_path / "ds").force_estimator
     if recorded is not None:

@@ -18,7 +18,8 @@ from typing import Any
 
 from app.cli.output import emit, progress
 from farm_core.errors import ConfigurationError
-from farm_core.eval.experiment import checkpoint_info, demo_context
+from farm_core.eval.checkpoints import checkpoint_info
+from farm_core.eval.demos import demo_context
 from sim.evaluation import run_checkpoint_episode
 from sim.experts.base import run_expert_episode
 from sim.tasks.env import EnvConfig, TaskEnv
