@@ -11,7 +11,7 @@ export PYOPENGL_PLATFORM ?= egl
 # Debian packages: headless Chromium for browser tests, libusb for pyrealsense2, EGL/Mesa for MuJoCo.
 APT_PACKAGES := chromium libusb-1.0-0 libegl1 libgl1-mesa-dri libgles2 ffmpeg
 
-.PHONY: install system run test lint typecheck frontend clean lerobot-env
+.PHONY: install system run test lint typecheck frontend clean lerobot-env reproduce-cpu
 
 install: $(STAMP)
 
@@ -79,6 +79,11 @@ typecheck: install
 test: install
 	$(MAKE) --jobs=2 --output-sync=target frontend lint typecheck
 	$(BIN)/pytest $(PYTEST_ARGS)
+
+# The paper's experiment on this CPU (hours; resumable: run it again after an interruption). Each policy's
+# evaluation lands in results/sim-cpu/ and the README's table as soon as it is done.
+reproduce-cpu: install
+	$(BIN)/farm reproduce --profile cpu --out data/reproduce-cpu --results results/sim-cpu --readme README.md
 
 clean:
 	rm -rf $(VENV) .make .pytest_cache .mypy_cache .ruff_cache

@@ -89,7 +89,10 @@ class ExperimentProfile:
         return d
 
     def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        """What a stage's result depends on: every field but the name and which tasks and variants run (a
+        run of a subset, ``--tasks``, makes the same stages as the whole profile, so they are shared)."""
+        d = {k: v for k, v in self.to_dict().items() if k not in ("name", "tasks", "variants")}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 PROFILES: dict[str, ExperimentProfile] = {
@@ -315,13 +318,13 @@ class _StageRunner:
         return result
 
 
-def _record_stage(
-    backend: ExperimentBackend, profile: ExperimentProfile, task: str, t_i: int, demos_dir: Path
-) -> dict[str, Any]:
-    """Record the expert demonstrations of the ``t_i``-th task."""
+def _record_stage(backend: ExperimentBackend, profile: ExperimentProfile, task: str, demos_dir: Path) -> dict[str, Any]:
+    """Record the expert demonstrations of ``task`` (seeds by the task's place among all tasks, so that a run
+    of a subset of the tasks records the same demonstrations as the whole profile)."""
     if demos_dir.exists():  # an interrupted recording: start the task's demonstrations over
         shutil.rmtree(demos_dir)
-    summary = backend.record(task, profile.demos_per_task, demos_dir, profile.seed + 10_000 * t_i, profile.demo_max_s)
+    seed = profile.seed + 10_000 * TASKS.index(task)
+    summary = backend.record(task, profile.demos_per_task, demos_dir, seed, profile.demo_max_s)
     n = int(summary.get("n_episodes", 0))
     if n < 1:
         raise DataError(f"no usable expert demonstration of '{task}' was recorded: see {demos_dir}")
@@ -425,9 +428,9 @@ def run_experiment(
     store.open()
     stage = _StageRunner(store, progress or (lambda m: log.info("%s", m)), on_stage)
     results: list[dict[str, Any]] = []
-    for t_i, task in enumerate(profile.tasks):
+    for task in profile.tasks:
         demos_dir = root / "demos" / task
-        stage(f"record/{task}", partial(_record_stage, backend, profile, task, t_i, demos_dir))
+        stage(f"record/{task}", partial(_record_stage, backend, profile, task, demos_dir))
         for variant in profile.variants:
             ds_dir = root / "datasets" / task / variant
             train_dir = root / "train" / task / variant

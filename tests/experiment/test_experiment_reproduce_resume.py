@@ -11,7 +11,8 @@ import torch
 
 import farm_core.policy.train  # noqa: F401  (before any MuJoCo render: see preload_policy_stack)
 from farm_core.errors import ConfigurationError
-from farm_core.eval.experiment import get_profile, run_experiment
+from farm_core.eval.experiment import StageStore, get_profile, run_experiment
+from farm_core.eval.publish import ResultsStore, publishing_hook
 
 #: one task, two variants, one 1.2 s demonstration, two training steps, one 0.2 s rollout
 TINY = replace(
@@ -136,7 +137,14 @@ def test_the_cpu_profile_trains_and_rolls_out_every_task_and_resumes(tmp_path: P
 
     with pytest.raises(Interrupt):
         run_experiment(TINY_CPU, out, backend, device="cpu", on_stage=interrupt_after_the_plant_policy)
-    res = run_experiment(TINY_CPU, out, backend, device="cpu")
+    results = tmp_path / "repo" / "results" / "sim-cpu"
+    readme = tmp_path / "repo" / "README.md"
+    readme.parent.mkdir()
+    readme.write_text("# Lab\n\n<!-- results:sim-tiny-cpu:begin -->\nold\n<!-- results:sim-tiny-cpu:end -->\nafter\n")
+    store = ResultsStore(results, TINY_CPU, "farm reproduce --profile tiny-cpu")
+    res = run_experiment(
+        TINY_CPU, out, backend, device="cpu", on_stage=publishing_hook(store, out, readme, lambda _m: None)
+    )
     assert res.skipped == ["record/plant", "build/plant/farm", "train/plant/farm"]
     assert [r["task"] for r in res.results] == ["plant", "grape", "screw"]
     for task in ("plant", "grape", "screw"):
@@ -146,3 +154,23 @@ def test_the_cpu_profile_trains_and_rolls_out_every_task_and_resumes(tmp_path: P
         assert 0 < ev["latency_s"] < 30
         cfg = json.loads((out / "train" / task / "farm" / "checkpoints" / "step-0000002" / "config.json").read_text())
         assert cfg["policy"]["norm_min_range"] > 0 and cfg["policy"]["crop_is_random"] is False
+
+    # what the repository now holds: every policy, the summary, the plots, the README's table
+    doc = json.loads((results / "results.json").read_text())
+    assert [(r["task"], r["variant"]) for r in doc["results"]] == [(t, "farm") for t in ("plant", "grape", "screw")]
+    assert all(r["success_rate"] in (0.0, 1.0) and len(r["ci95"]) == 2 for r in doc["results"])
+    assert doc["command"] == "farm reproduce --profile tiny-cpu" and doc["machine"]["cpus"] >= 1
+    assert (results / "plots" / "success_rates.png").stat().st_size > 0
+    assert (results / "plots" / "screw_force_ecdf.png").stat().st_size > 0
+    text = readme.read_text()
+    assert "old" not in text and text.endswith("<!-- results:sim-tiny-cpu:end -->\nafter\n")
+    assert "| grape | **" in text and "(95)" in text and "W1 on screw (N)" in text
+
+    # a fresh machine with only the repository: nothing is recorded, trained or evaluated again
+    fresh = tmp_path / "fresh"
+    stages = StageStore(fresh, TINY_CPU)
+    stages.open()
+    marked = store.mark_published(stages)
+    assert len(marked) == 12  # record, build, train, eval of each task
+    again = run_experiment(TINY_CPU, fresh, backend, device="cpu")
+    assert again.ran == [] and not (fresh / "demos").exists() and not (fresh / "train").exists()

@@ -18,11 +18,15 @@ See :mod:`farm_core.eval.experiment`.
 from __future__ import annotations
 
 import argparse
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from app.cli.output import emit, progress
-from farm_core.eval.experiment import PROFILES, TASKS, get_profile, reset_experiment, run_experiment
+from farm_core.datasets.schema import VARIANTS
+from farm_core.errors import ConfigurationError
+from farm_core.eval.experiment import PROFILES, TASKS, StageStore, get_profile, reset_experiment, run_experiment
 from sim.evaluation import SimBackend
 
 
@@ -31,6 +35,7 @@ def register(sub: Any) -> None:
     p.add_argument("--profile", required=True, choices=tuple(PROFILES), help="smoke (CPU minutes) or paper (GPU)")
     p.add_argument("--out", required=True, type=Path, help="experiment folder (created; re-run to resume)")
     p.add_argument("--tasks", default=None, help=f"comma-separated subset of {','.join(TASKS)}")
+    p.add_argument("--variants", default=None, help=f"comma-separated subset of {','.join(VARIANTS)}")
     p.add_argument("--restart", action="store_true", help="discard a previous run in --out and start over")
     p.add_argument(
         "--device", default=None, help="torch device for training and evaluation (default: cuda if available)"
@@ -38,8 +43,32 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: 1 for smoke, torch's own for paper)"
     )
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="publish each evaluated policy into this folder as it lands (e.g. results/sim-cpu) and skip the "
+        "policies it already holds",
+    )
+    p.add_argument(
+        "--readme", type=Path, default=None, help="with --results: rewrite the results table between its markers"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
+
+
+def _publisher(args: argparse.Namespace, profile: Any) -> tuple[Any, Callable[[str, str], None] | None]:
+    """The results store of ``--results`` (None without it) and the stage hook that publishes into it."""
+    if args.results is None:
+        if args.readme is not None:
+            raise ConfigurationError("--readme needs --results (the table is written from the published results)")
+        return None, None
+    from farm_core.eval.publish import ResultsStore, publishing_hook
+
+    if args.readme is not None and not args.readme.is_file():
+        raise ConfigurationError(f"--readme {args.readme}: no such file")
+    store = ResultsStore(args.results, profile, " ".join(["farm", *sys.argv[1:]]))
+    return store, publishing_hook(store, Path(args.out), args.readme, progress)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,16 +78,31 @@ def run(args: argparse.Namespace) -> int:
     overrides: dict[str, Any] = {}
     if args.tasks:
         overrides["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.variants:
+        overrides["variants"] = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     profile = get_profile(args.profile, **overrides)
     threads = args.threads if args.threads is not None else (1 if profile.train_preset == "smoke" else None)
     if threads is not None:
         import torch
 
         torch.set_num_threads(max(1, threads))
+    store, on_stage = _publisher(args, profile)
     if args.restart:
         reset_experiment(args.out)
+    if store is not None:
+        stages = StageStore(Path(args.out), profile)
+        stages.open()
+        for name in store.mark_published(stages):
+            progress(f"[reproduce] {name}: published in {args.results}, skipped")
     result = run_experiment(
-        profile, args.out, SimBackend(args.device, progress=progress), device=args.device, progress=progress
+        profile,
+        args.out,
+        SimBackend(args.device, progress=progress),
+        device=args.device,
+        progress=progress,
+        on_stage=on_stage,
     )
+    if store is not None:
+        store.write_summary(args.readme)
     emit(result.to_dict(), args.json)
     return 0
