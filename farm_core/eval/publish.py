@@ -232,15 +232,19 @@ def results_table(profile: ExperimentProfile, rows: Sequence[Mapping[str, Any]],
     return "\n".join(lines)
 
 
+def replace_between(path: Path, begin: str, end: str, text: str) -> None:
+    """Replace what stands between the marker lines ``begin`` and ``end`` in ``path`` with ``text``."""
+    doc = path.read_text()
+    if begin not in doc or end not in doc or doc.index(begin) > doc.index(end):
+        raise DataError(f"{path} lacks the marker lines {begin} ... {end}: add them where the table belongs")
+    head, rest = doc.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    write_text_atomic(path, f"{head}{begin}\n{text}\n{end}{tail}")
+
+
 def update_readme(readme: Path, profile_name: str, table: str) -> None:
     """Replace what stands between the profile's two marker lines in ``readme`` with ``table``."""
-    begin, end = README_BEGIN.format(name=profile_name), README_END.format(name=profile_name)
-    text = readme.read_text()
-    if begin not in text or end not in text or text.index(begin) > text.index(end):
-        raise DataError(f"{readme} lacks the marker lines {begin} ... {end}: add them where the table belongs")
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    write_text_atomic(readme, f"{head}{begin}\n{table}\n{end}{tail}")
+    replace_between(readme, README_BEGIN.format(name=profile_name), README_END.format(name=profile_name), table)
 
 
 def write_results_plots(store: ResultsStore, rows: Sequence[Mapping[str, Any]]) -> list[Path]:
