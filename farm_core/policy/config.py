@@ -186,7 +186,7 @@ TRAIN_PRESETS: dict[Preset, dict[str, Any]] = {
     "paper": {},
     "smoke": {"steps": 300, "batch_size": 16, "warmup_steps": 20, "save_every": 100, "log_every": 10, "lr": 1e-3},
     "cpu": {
-        "steps": 8000,
+        "steps": 7000,
         "batch_size": 32,
         "warmup_steps": 300,
         "save_every": 1000,
