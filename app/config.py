@@ -49,6 +49,11 @@ class Settings(BaseSettings):
         "later, while Mesa renders, can crash the process (two LLVMs)",
     )
     max_concurrent_jobs: int = Field(default=1, ge=1, description="worker processes running at the same time")
+    shipped_dir: Path | None = Field(
+        default=None,
+        description="folder of shipped policies registered as checkpoints at start (default: the package's "
+        "farm_core/policy/shipped)",
+    )
 
     def resolved_data_dir(self) -> Path:
         """The data directory as an absolute path (created if missing)."""

@@ -207,6 +207,8 @@ class CheckpointOut(Orm):
     step: int | None
     metrics: dict[str, Any]
     created_at: datetime
+    task: str | None = Field(default=None, description="the task it was trained for, where known")
+    shipped: bool = Field(default=False, description="a policy shipped with the package (path shipped:NAME)")
 
 
 class CheckpointIn(Input):

@@ -196,6 +196,17 @@ class Checkpoint(Base):
 
     job: Mapped[Job | None] = relationship(back_populates="checkpoints")
 
+    @property
+    def shipped(self) -> bool:
+        """A policy shipped with the package: its path is ``shipped:NAME`` (registered at server start)."""
+        return self.path.startswith("shipped:")
+
+    @property
+    def task(self) -> str | None:
+        """The task the checkpoint was trained for, where known (a shipped policy records it)."""
+        task = (self.metrics or {}).get("task")
+        return str(task) if task else None
+
 
 class DeploymentRun(Base):
     """A series of rollouts of one policy on one task."""

@@ -50,13 +50,14 @@ from app.db.models import (
 )
 from app.db.session import Database
 from app.services.adapters import RecordingRequest, RolloutRequest, RolloutResult
-from app.services.errors import ConflictError, InvalidRequestError, NotFoundError
+from app.services.errors import ConflictError, InvalidRequestError, NotFoundError, UnavailableError
 from app.services.jobs import JobLive, JobManager, find_checkpoints, register_checkpoints
 from app.services.lab_runtime import EpisodeEnd, LabRuntime
 from app.services.rig_adapters import preload_policy_stack, preload_sensor_estimator, repair_interrupted_episode
 from farm_core.datasets.schema import check_variant
-from farm_core.errors import DataError
+from farm_core.errors import DataError, FarmError
 from farm_core.eval.metrics import success_rate, w1_equal_mass
+from farm_core.policy.shipped import is_shipped_ref, list_shipped, resolve_shipped
 from sim.tasks.registry import EXPERT_POLICIES, TASKS
 
 log = logging.getLogger(__name__)
@@ -107,6 +108,7 @@ class Lab:
                 kind = "sim" if self.settings.rig == "sim" else "hardware"
                 s.add(Rig(name=name, kind=kind, spec=self.settings.rig))
         self.recover_after_crash()
+        self.register_shipped_policies()
         if self.settings.preload_policy_stack:
             preload_policy_stack()
         if self.settings.connect_rig:
@@ -622,6 +624,44 @@ class Lab:
             self._audit(s, actor, "checkpoint.register", "checkpoint", c.id)
             return c
 
+    def register_shipped_policies(self) -> list[Checkpoint]:
+        """A checkpoint row per shipped policy (:mod:`farm_core.policy.shipped`), keyed by its ``shipped:NAME``
+        path: added when missing, brought up to date when the policy changed; never duplicated."""
+        try:
+            shipped = list_shipped(self.settings.shipped_dir)
+        except FarmError as err:
+            log.warning("shipped policies not registered: %s", err)
+            return []
+        out: list[Checkpoint] = []
+        with self.db.session() as s:
+            for p in shipped:
+                metrics = {
+                    "shipped": True,
+                    "task": p.task,
+                    "size_bytes": p.size_bytes,
+                    **({"training": p.training} if p.training is not None else {}),
+                }
+                c = s.scalar(select(Checkpoint).where(Checkpoint.path == p.ref))
+                if c is None:
+                    c = Checkpoint(name=p.title, variant=p.variant or None, path=p.ref, step=p.step, metrics=metrics)
+                    s.add(c)
+                    s.flush()
+                    self._audit(s, "system", "checkpoint.register", "checkpoint", c.id, {"shipped": p.name})
+                elif (c.variant, c.step, c.metrics) != (p.variant or None, p.step, metrics):
+                    c.variant, c.step, c.metrics = p.variant or None, p.step, metrics
+                out.append(c)
+        return out
+
+    def _checkpoint_folder(self, ck: Checkpoint) -> str:
+        """The folder of a checkpoint row (a shipped policy's ``shipped:NAME`` resolved in this server's
+        folder of shipped policies)."""
+        if not is_shipped_ref(ck.path):
+            return ck.path
+        try:
+            return str(resolve_shipped(ck.path, self.settings.shipped_dir))
+        except FarmError as err:
+            raise UnavailableError(f"checkpoint {ck.id} ({ck.name}): {err}") from None
+
     # -- deployment runs -------------------------------------------------------------------------------------
     def create_run(
         self,
@@ -682,7 +722,7 @@ class Lab:
                 run_id=run.id,
                 task=run.task,
                 policy=run.policy,
-                checkpoint_path=ck.path if ck else None,
+                checkpoint_path=self._checkpoint_folder(ck) if ck else None,
                 n_rollouts=run.n_rollouts,
                 seed=run.seed,
                 out_dir=self.data_dir / "runs" / str(run.id),

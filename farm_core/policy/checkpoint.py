@@ -73,7 +73,12 @@ def save_policy(folder: str | Path, policy: DiffusionPolicy, train: TrainConfig 
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint folder from a folder that is one, a ``checkpoints`` folder, or a training output folder."""
+    """A checkpoint folder from a folder that is one, a ``checkpoints`` folder, a training output folder, or
+    ``shipped:NAME`` (a policy shipped with the package, :mod:`farm_core.policy.shipped`)."""
+    if str(path).startswith("shipped:"):
+        from farm_core.policy.shipped import resolve_shipped
+
+        return resolve_shipped(str(path))
     p = Path(path)
     for candidate in (p, p / "checkpoints"):
         if (candidate / CONFIG_NAME).is_file() and (candidate / MODEL_NAME).is_file():
@@ -83,7 +88,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
             folder = candidate / latest.read_text().strip()
             if (folder / CONFIG_NAME).is_file():
                 return folder
-    raise DataError(f"no policy checkpoint at {p}: pass a folder written by `farm train` (it has {CONFIG_NAME})")
+    raise DataError(
+        f"no policy checkpoint at {p}: pass a folder written by `farm train` (it has {CONFIG_NAME}) or shipped:NAME"
+    )
 
 
 def read_config(folder: str | Path) -> tuple[PolicyConfig, TrainConfig | None, dict[str, Stats], dict[str, Any]]:

@@ -79,7 +79,8 @@ def _setup(
     from farm_core.policy.checkpoint import load_policy
 
     info = checkpoint_info(checkpoint)
-    ctx = demo_context(Path(demos) if demos is not None else info.dataset)
+    # a shipped checkpoint's dataset is not on this machine: the facts it recorded at ship time stand in
+    ctx = demo_context(Path(demos)) if demos is not None else demo_context(info.dataset, info.demonstrations)
     if ctx.task is not None and ctx.task != task:
         log.warning("the demonstrations are of task '%s', evaluating on '%s'", ctx.task, task)
     obs_cfg = ObservationConfig(

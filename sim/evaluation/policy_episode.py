@@ -30,7 +30,7 @@ def cached_policy(checkpoint: str | Path) -> tuple[Any, CheckpointInfo, DemoCont
     if key not in _POLICIES:
         preload_policy_stack()
         dev = "cuda" if torch.cuda.is_available() else "cpu"
-        _POLICIES[key] = (load_policy(info.path, device=dev), info, demo_context(info.dataset))
+        _POLICIES[key] = (load_policy(info.path, device=dev), info, demo_context(info.dataset, info.demonstrations))
     return _POLICIES[key]
 
 

@@ -60,7 +60,10 @@ class LiveServer:
         return httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
 
 
-def make_settings(root: Path, rig: str | None = None, preload_policy: bool = False) -> Settings:
+def make_settings(
+    root: Path, rig: str | None = None, preload_policy: bool = False, shipped_dir: Path | None = None
+) -> Settings:
+    """Settings of a test server under ``root``; no shipped policies unless ``shipped_dir`` names a folder."""
     rig_path = root / "rig.toml"
     rig_path.write_text(TEST_RIG_TOML)
     return Settings(
@@ -69,6 +72,7 @@ def make_settings(root: Path, rig: str | None = None, preload_policy: bool = Fal
         rig=rig or str(rig_path),
         dashboard_dir=root / "no-dashboard",
         preload_policy_stack=preload_policy,
+        shipped_dir=shipped_dir or root / "no-shipped",
     )
 
 

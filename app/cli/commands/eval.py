@@ -1,7 +1,8 @@
 """``farm eval``: roll a policy checkpoint out on a simulated task and report success rate and force matching.
 
 ``farm eval --checkpoint DIR --task T --rollouts N --seed S [--out DIR] [--demos DIR] [--json]`` loads the
-checkpoint (a checkpoint folder or a ``farm train`` output folder), runs N rollouts (seeds S..S+N-1) on the
+checkpoint (a checkpoint folder, a ``farm train`` output folder, or ``shipped:NAME``: a policy shipped with
+the package, :mod:`farm_core.policy.shipped`), runs N rollouts (seeds S..S+N-1) on the
 MuJoCo task faster than real time — one action per dataset step, the variant's gripper scheme (dual-mode
 for farm and force-aware, width-only for tactile-aware, binary for vision-only) on the simulated XL430, the
 task's automatic success detection — and prints ``success_rate``, ``ci95`` (95 % Wilson), ``w1_n``
@@ -41,7 +42,12 @@ def latency_arg(text: str) -> float | None:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("eval", help="evaluate a policy checkpoint on a simulated task")
-    p.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder or `farm train` output folder")
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        type=Path,
+        help="checkpoint folder, `farm train` output folder, or shipped:NAME (a policy shipped with the package)",
+    )
     p.add_argument("--task", required=True, choices=TASK_NAMES)
     p.add_argument("--rollouts", type=int_at_least(1), default=20, help="number of rollouts")
     p.add_argument("--seed", type=int, default=0, help="seed of the first rollout (then +1 each)")

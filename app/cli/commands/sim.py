@@ -61,7 +61,7 @@ def _env_config(policy: str, is_expert: bool) -> EnvConfig:
     if is_expert:
         return EnvConfig(render_images=False, tactile_grid=False)
     info = checkpoint_info(policy)
-    return EnvConfig(control_period_s=float(demo_context(info.dataset).dt_s))
+    return EnvConfig(control_period_s=float(demo_context(info.dataset, info.demonstrations).dt_s))
 
 
 def run_command(args: argparse.Namespace) -> int:
