@@ -83,7 +83,7 @@ test: install
 # The paper's experiment on this CPU (hours; resumable: run it again after an interruption). Each policy's
 # evaluation lands in results/sim-cpu/ and the README's table as soon as it is done.
 reproduce-cpu: install
-	$(BIN)/farm reproduce --profile cpu --out data/reproduce-cpu --results results/sim-cpu --readme README.md
+	$(BIN)/farm reproduce --profile cpu --out data/reproduce-cpu --results results/sim-cpu --readme README.md --ship
 
 clean:
 	rm -rf $(VENV) .make .pytest_cache .mypy_cache .ruff_cache

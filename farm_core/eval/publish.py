@@ -345,11 +345,39 @@ def publish_from_experiment(store: ResultsStore, exp_root: Path, task: str, vari
     return store.publish_policy(task, variant, evaluation, training, traces)
 
 
+#: the variant whose policy of each task ships with the project (``farm-<task>``)
+SHIPPED_VARIANT = "farm"
+
+
+def ship_policy(store: ResultsStore, exp_root: Path, task: str, shipped_root: Path | None = None) -> Path:
+    """Ship the experiment's FARM policy of ``task`` as ``farm-<task>`` with its published record (how it
+    was trained and how it did) as ``training.json``."""
+    from farm_core.policy.shipped import ship_checkpoint
+
+    doc = store.get(task, SHIPPED_VARIANT) or {}
+    record = {
+        "command": store.command,
+        "profile": store.profile.to_dict(),
+        "training": doc.get("training"),
+        "evaluation": {k: v for k, v in doc.get("eval", {}).items() if k != "outcomes"},
+        "latency_s": doc.get("latency_s"),
+        "machine": doc.get("machine"),
+    }
+    train_dir = exp_root / "train" / task / SHIPPED_VARIANT
+    return ship_checkpoint(train_dir, f"{SHIPPED_VARIANT}-{task}", root=shipped_root, record=record, task=task)
+
+
 def publishing_hook(
-    store: ResultsStore, exp_root: Path, readme: Path | None, say: Callable[[str], None]
+    store: ResultsStore,
+    exp_root: Path,
+    readme: Path | None,
+    say: Callable[[str], None],
+    ship: bool = False,
+    shipped_root: Path | None = None,
 ) -> Callable[[str, str], None]:
     """An ``on_stage`` hook for :func:`~farm_core.eval.experiment.run_experiment`: after each evaluation
-    stage (run now or found done) that ``store`` does not hold yet, publish it and rewrite the summary."""
+    stage (run now or found done) that ``store`` does not hold yet, publish it and rewrite the summary;
+    with ``ship``, a FARM policy also ships (:func:`ship_policy`)."""
 
     def on_stage(name: str, status: str) -> None:
         kind, _, rest = name.partition("/")
@@ -361,5 +389,7 @@ def publishing_hook(
         say(f"[reproduce] publishing {task}/{variant} into {store.root}")
         publish_from_experiment(store, exp_root, task, variant)
         store.write_summary(readme)
+        if ship and variant == SHIPPED_VARIANT:
+            say(f"[reproduce] shipping {task}/{variant}: {ship_policy(store, exp_root, task, shipped_root)}")
 
     return on_stage

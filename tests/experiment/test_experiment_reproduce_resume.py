@@ -142,8 +142,13 @@ def test_the_cpu_profile_trains_and_rolls_out_every_task_and_resumes(tmp_path: P
     readme.parent.mkdir()
     readme.write_text("# Lab\n\n<!-- results:sim-tiny-cpu:begin -->\nold\n<!-- results:sim-tiny-cpu:end -->\nafter\n")
     store = ResultsStore(results, TINY_CPU, "farm reproduce --profile tiny-cpu")
+    shipped = tmp_path / "repo" / "shipped"
     res = run_experiment(
-        TINY_CPU, out, backend, device="cpu", on_stage=publishing_hook(store, out, readme, lambda _m: None)
+        TINY_CPU,
+        out,
+        backend,
+        device="cpu",
+        on_stage=publishing_hook(store, out, readme, lambda _m: None, ship=True, shipped_root=shipped),
     )
     assert res.skipped == ["record/plant", "build/plant/farm", "train/plant/farm"]
     assert [r["task"] for r in res.results] == ["plant", "grape", "screw"]
@@ -165,6 +170,14 @@ def test_the_cpu_profile_trains_and_rolls_out_every_task_and_resumes(tmp_path: P
     text = readme.read_text()
     assert "old" not in text and text.endswith("<!-- results:sim-tiny-cpu:end -->\nafter\n")
     assert "| grape | **" in text and "(95)" in text and "W1 on screw (N)" in text
+
+    # each task's FARM policy ships, with the record of how it was trained and how it did
+    from farm_core.policy.shipped import list_shipped
+
+    ships = {p.name: p for p in list_shipped(shipped)}
+    assert sorted(ships) == ["farm-grape", "farm-plant", "farm-screw"]
+    record = json.loads((ships["farm-grape"].path / "training.json").read_text())
+    assert record["evaluation"]["n"] == 1 and record["command"] == "farm reproduce --profile tiny-cpu"
 
     # a fresh machine with only the repository: nothing is recorded, trained or evaluated again
     fresh = tmp_path / "fresh"

@@ -53,6 +53,11 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--readme", type=Path, default=None, help="with --results: rewrite the results table between its markers"
     )
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help="with --results: ship each task's FARM policy with the project (farm_core/policy/shipped/farm-TASK)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
 
@@ -60,15 +65,15 @@ def register(sub: Any) -> None:
 def _publisher(args: argparse.Namespace, profile: Any) -> tuple[Any, Callable[[str, str], None] | None]:
     """The results store of ``--results`` (None without it) and the stage hook that publishes into it."""
     if args.results is None:
-        if args.readme is not None:
-            raise ConfigurationError("--readme needs --results (the table is written from the published results)")
+        if args.readme is not None or args.ship:
+            raise ConfigurationError("--readme and --ship need --results (they are written from the published results)")
         return None, None
     from farm_core.eval.publish import ResultsStore, publishing_hook
 
     if args.readme is not None and not args.readme.is_file():
         raise ConfigurationError(f"--readme {args.readme}: no such file")
     store = ResultsStore(args.results, profile, " ".join(["farm", *sys.argv[1:]]))
-    return store, publishing_hook(store, Path(args.out), args.readme, progress)
+    return store, publishing_hook(store, Path(args.out), args.readme, progress, ship=args.ship)
 
 
 def run(args: argparse.Namespace) -> int:
