@@ -33,7 +33,13 @@ export function DeployPage() {
           <option value="checkpoint">checkpoint</option><option value="expert">scripted expert</option><option value="expert-binary">expert (binary gripper)</option>
         </select>
         {policy === "checkpoint" && (
-          <select data-testid="run-checkpoint" value={checkpointId ?? ""} onChange={(e) => setCheckpointId(e.target.value ? Number(e.target.value) : null)}>
+          <select data-testid="run-checkpoint" value={checkpointId ?? ""} onChange={(e) => {
+            const id = e.target.value ? Number(e.target.value) : null;
+            setCheckpointId(id);
+            // a checkpoint that knows its task (a shipped policy) selects it
+            const known = (checkpoints.value ?? []).find((c) => c.id === id)?.task;
+            if (known) setTask(known as TaskName);
+          }}>
             <option value="">(checkpoint)</option>
             {(checkpoints.value ?? []).map((c) => <option key={c.id} value={c.id}>#{c.id} {c.name}</option>)}
           </select>
