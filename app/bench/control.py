@@ -29,8 +29,11 @@ import numpy as np
 import torch
 
 from app.cli.output import progress
+from farm_core.control.actions import ActionLayout
+from farm_core.control.observation import VariantObservationBuilder
 from farm_core.control.plant import SpringGripperParams, build_plant_rig
-from farm_core.control.runner import ActionLayout, PolicyRunner, RunnerConfig, RunResult, VariantObservationBuilder
+from farm_core.control.runner import PolicyRunner
+from farm_core.control.runner_config import RunnerConfig, RunResult
 from farm_core.control.scripted import GoToPolicy
 from farm_core.datasets.schema import ACTION, STATE, Stats, Variant, variant_schema
 from farm_core.eval.plant_task import grid_force_image

@@ -1,6 +1,7 @@
 """Deployment control: the dual-mode gripper controller, PID, safety limits, and the policy runner.
 
-Import submodules directly (``farm_core.control.dual_mode``, ``.runner``, ``.safety``, ``.rotation``,
+Import submodules directly (``farm_core.control.dual_mode``, ``.runner`` with ``.actions``, ``.observation``,
+``.schedule`` and ``.runner_config``, ``.safety``, ``.rotation``,
 ``.plant`` for the analytic test plant, ``.scripted`` for scripted policies).
 """
 

@@ -3,7 +3,7 @@
 A diffusion policy's chunk is thousands of small torch operations; each one takes the interpreter lock for
 a moment, so inference on a thread of the control process delays the 25 Hz gripper loop by whole
 switch intervals. :class:`ProcessChunkPolicy` runs the policy in a spawned process (fresh interpreter,
-its own torch threads, lowered CPU priority) and is itself a :class:`~farm_core.control.runner.ChunkPolicy`:
+its own torch threads, lowered CPU priority) and is itself a :class:`~farm_core.control.actions.ChunkPolicy`:
 ``predict_chunk`` sends the observation over a pipe and waits for the chunk, and waiting on a pipe holds
 no lock. The LeRobot async-inference server and UMI's policy process separate inference the same way.
 
@@ -127,7 +127,7 @@ class ProcessChunkPolicy:
         return self._proc.is_alive()
 
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """The child policy's chunk for ``obs`` (see :class:`~farm_core.control.runner.ChunkPolicy`)."""
+        """The child policy's chunk for ``obs`` (see :class:`~farm_core.control.actions.ChunkPolicy`)."""
         if not self._proc.is_alive():
             raise InferenceProcessError(f"the inference process is not running (exit code {self._proc.exitcode})")
         try:

@@ -1,4 +1,4 @@
-"""Scripted :class:`~farm_core.control.runner.ChunkPolicy` implementations for smoke runs and tests.
+"""Scripted :class:`~farm_core.control.actions.ChunkPolicy` implementations for smoke runs and tests.
 
 - :class:`GoToPolicy`: each chunk moves the pose from the observed one towards a goal pose at a bounded
   speed (row ``k`` is ``k`` steps of ``action_dt_s`` along the way) with a constant gripper target.
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from farm_core.control.actions import ActionLayout, ChunkPolicy
 from farm_core.control.rotation import matrix_from_rot6d, pose9_from_matrix
-from farm_core.control.runner import ActionLayout, ChunkPolicy
 from farm_core.datasets.schema import POSE_NAMES, STATE, STATE_NAMES
 from farm_core.errors import DataError
 

@@ -14,10 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from farm_core.control.actions import ActionLayout
 from farm_core.control.dual_mode import DualModeConfig, DualModeController
+from farm_core.control.observation import RigSnapshot, VariantObservationBuilder, ground_truth_force
 from farm_core.control.plant import SpringGripperParams, build_plant_rig
 from farm_core.control.rotation import pose9_from_matrix
-from farm_core.control.runner import ActionLayout, RigSnapshot, VariantObservationBuilder, ground_truth_force
 from farm_core.control.safety import SafetyLimits
 from farm_core.datasets.schema import FORCE_IMAGE, IMAGE_FEATURES, IMAGE_SIZE, Variant, check_variant
 from farm_core.devices.samples import FloatArray

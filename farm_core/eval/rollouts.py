@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from farm_core.control.runner import ChunkPolicy
+from farm_core.control.actions import ChunkPolicy
 from farm_core.errors import ConfigurationError, DataError, SafetyError
 from farm_core.eval.episode import EpisodeHook, EpisodeLimits, info_time_s, run_episode
 from farm_core.eval.metrics import success_rate, w1_equal_mass

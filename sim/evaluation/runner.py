@@ -19,16 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from farm_core.control.actions import ActionLayout
+from farm_core.control.observation import ForceEstimate, RigSnapshot, ground_truth_force
 from farm_core.control.rotation import pose9_from_matrix
-from farm_core.control.runner import (
-    ActionLayout,
-    ForceEstimate,
-    PolicyRunner,
-    RigSnapshot,
-    RunnerConfig,
-    RunResult,
-    ground_truth_force,
-)
+from farm_core.control.runner import PolicyRunner
+from farm_core.control.runner_config import RunnerConfig, RunResult
 from farm_core.devices.samples import TactileFrame
 from farm_core.eval.checkpoints import CheckpointInfo
 from farm_core.eval.observation import MemoGrid, PolicyObservationAdapter

@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from farm_core.control.actions import ActionLayout, ChunkPolicy
+from farm_core.control.observation import VariantObservationBuilder
 from farm_core.control.plant import SpringPlant, build_plant_rig
-from farm_core.control.runner import (
-    ActionLayout,
-    ChunkPolicy,
-    PolicyRunner,
-    RunnerConfig,
-    RunResult,
-    VariantObservationBuilder,
-)
+from farm_core.control.runner import PolicyRunner
+from farm_core.control.runner_config import RunnerConfig, RunResult
 
 
 def start_pose() -> np.ndarray:

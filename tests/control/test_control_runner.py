@@ -7,17 +7,14 @@ import math
 import numpy as np
 import pytest
 
+from farm_core.control.actions import ActionLayout, ChunkPolicy
 from farm_core.control.dual_mode import GripperMode
+from farm_core.control.observation import VariantObservationBuilder
 from farm_core.control.plant import SpringGripperParams, build_plant_rig
-from farm_core.control.runner import (
-    ActionLayout,
-    ActionSchedule,
-    ChunkPolicy,
-    PolicyRunner,
-    RunnerConfig,
-    VariantObservationBuilder,
-)
+from farm_core.control.runner import PolicyRunner
+from farm_core.control.runner_config import RunnerConfig
 from farm_core.control.safety import SafetyConfig, SafetyLimits
+from farm_core.control.schedule import ActionSchedule
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
 from farm_core.datasets.schema import ACTION_NAMES, STATE
 from farm_core.errors import ConfigurationError, DataError

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from farm_core.control.actions import ActionLayout
 from farm_core.control.inference_process import InferenceProcessError, ProcessChunkPolicy
-from farm_core.control.runner import ActionLayout
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
 from farm_core.datasets.schema import STATE
 from tests.control.plant_runs import run_realtime_on_plant, start_pose

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from farm_core.control.runner import ActionLayout
+from farm_core.control.actions import ActionLayout
 from farm_core.control.scripted import GoToPolicy
 from farm_core.errors import ConfigurationError
 from farm_core.eval.plant_task import PlantGraspEnv
