@@ -7,7 +7,7 @@ are the dataset the checkpoint was trained on (named in its config) or ``demos``
 
 Two ways to step: ``mode="env"`` executes one action per ``TaskEnv.step`` (the environment's gripper
 controller in the variant's scheme; inference pauses the simulation, through
-:func:`farm_core.eval.experiment.evaluate_policy`); ``mode="runner"`` runs
+:func:`farm_core.eval.evaluation.evaluate_policy`); ``mode="runner"`` runs
 :class:`farm_core.control.runner.PolicyRunner` in stepped mode (:mod:`sim.evaluation.runner`).
 """
 

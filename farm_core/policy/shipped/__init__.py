@@ -10,7 +10,7 @@ This folder holds one sub-folder per policy (``farm-grape``, ``farm-plant``, ``f
 A shipped policy is used on machines that do not have the dataset it was trained on, so
 :func:`ship_checkpoint` records in ``config.json`` what the evaluation would otherwise read from that
 dataset (``"demonstrations"``: the task, the dataset step, the force and width sources, the camera size,
-the gripper threshold and the force estimator, as :func:`farm_core.eval.experiment.demo_context` derives
+the gripper threshold and the force estimator, as :func:`farm_core.eval.demos.demo_context` derives
 them); the evaluation falls back to them when the dataset is missing (W1 is then null with its reason).
 
 ``shipped:NAME`` is accepted wherever a checkpoint path is (:func:`farm_core.policy.checkpoint.resolve_checkpoint`,
@@ -175,7 +175,7 @@ def get_shipped(name: str, root: str | Path | None = None) -> ShippedPolicy:
 
 
 def demonstration_facts(dataset: str | Path) -> dict[str, Any]:
-    """What :func:`farm_core.eval.experiment.demo_context` derives from ``dataset`` that the evaluation's
+    """What :func:`farm_core.eval.demos.demo_context` derives from ``dataset`` that the evaluation's
     observation needs (the dataset's sync and build attributes, its episodes' camera size): stored with a
     shipped policy, read back by ``demo_context(..., recorded=...)`` where the dataset is missing."""
     from farm_core.eval.demos import demo_context
