@@ -28,16 +28,16 @@ from app.api.routes.auth import exchange_login_token
 from app.config import Settings, get_settings
 from app.db.models import TokenKind
 from app.db.session import Database, upgrade_database
+from app.services.default_adapters import RuntimeAdapters
 from app.services.jobs import JobManager
 from app.services.lab import Lab
-from app.services.lab_runtime import LabRuntime
-from app.services.rig_adapters import RuntimeAdapters
+from app.services.rig_runtime import RigRuntime
 from app.services.tokens import TokenCache
 from farm_core.rig import Rig, RigConfig, build_rig, load_rig_config
 
 log = logging.getLogger(__name__)
 
-LiveViewHook = Callable[[LabRuntime, Settings], Any]
+LiveViewHook = Callable[[RigRuntime, Settings], Any]
 
 LANDING = """<!doctype html><html><head><meta charset="utf-8"><title>FARM Lab</title></head>
 <body><h1>FARM Lab</h1><p>The API is at <a href="/docs">/docs</a> ({prefix}).
@@ -72,7 +72,7 @@ def build_lab(settings: Settings, adapters: RuntimeAdapters | None = None, migra
     def rig_factory() -> Rig:
         return build_rig(rig_config(settings.rig))
 
-    runtime = LabRuntime(rig_factory, adapters)
+    runtime = RigRuntime(rig_factory, adapters)
     jobs = JobManager(
         db,
         max_concurrent=settings.max_concurrent_jobs,

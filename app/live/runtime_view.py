@@ -9,10 +9,10 @@ from farm_core.rig import Rig
 
 
 class RuntimeView(Protocol):
-    """What the live view needs of the lab runtime (``app.services.lab_runtime.LabRuntime`` has it).
+    """What the live view needs of the lab runtime (``app.services.rig_runtime.RigRuntime`` has it).
 
     Optional, used when present: ``subscribe(listener) -> unsubscribe`` (runtime events, see
-    ``LabRuntime.subscribe``) and ``active_rig() -> Rig | None``, the rig the current activity drives when
+    ``RigRuntime.subscribe``) and ``active_rig() -> Rig | None``, the rig the current activity drives when
     that is not ``rig`` (a scripted expert's or a rollout's own simulated task world); the view then shows
     that rig while the activity lasts.
     """

@@ -16,8 +16,8 @@ import uvicorn
 
 from app.config import Settings
 from app.main import build_lab, create_app
+from app.services.default_adapters import preload_policy_stack
 from app.services.lab import Lab
-from app.services.rig_adapters import preload_policy_stack
 from app.services.tokens import create_token
 
 # torch/diffusers must be loaded before anything in this process renders through Mesa's EGL (a deployment

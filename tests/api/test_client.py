@@ -13,12 +13,15 @@ from app.db.models import Job, JobKind
 from tests.api.conftest import LiveServer
 
 PROGRESS_SCRIPT = r"""
-import json, sys, time
+import sys, time
+from app.jobs.events import EventWriter
+events = EventWriter.from_env()
 for i in range(1, 6):
-    print(json.dumps({"step": i, "total_steps": 5, "loss": 1.0 / i}), flush=True)
+    events.progress(i, 5)
+    events.metric(i, {"loss": 1.0 / i})
     print(f"log line {i}", file=sys.stderr, flush=True)
     time.sleep(0.1)
-print(json.dumps({"done": True}), flush=True)
+events.result({"done": True})
 """
 
 
@@ -82,7 +85,7 @@ def test_job_progress_and_logs_stream_as_server_sent_events(live_server: LiveSer
         s.add(job)
         s.flush()
         job_id = job.id
-    lab.jobs.submit(job_id)
+    lab.job_manager.submit(job_id)
     events = list(client.job_events(job_id))
     kinds = [k for k, _ in events]
     assert kinds[-1] == "end"

@@ -71,12 +71,12 @@ def test_restoring_an_episode_whose_trash_folder_is_gone_is_a_conflict(
     saved = _recorded_episode(api, sess["id"], "save")
     trashed = api.delete(f"/api/v1/episodes/{saved['id']}")
     assert trashed.status_code == 200
-    trash = live_server.lab.get_episode(saved["id"]).trash_path
+    trash = live_server.lab.episodes.get_episode(saved["id"]).trash_path
     assert trash is not None
     shutil.rmtree(trash)  # someone emptied the trash by hand
     r = api.post(f"/api/v1/episodes/{saved['id']}/restore")
     assert r.status_code == 409 and "no longer in the trash" in r.json()["detail"]
-    ep = live_server.lab.get_episode(saved["id"])
+    ep = live_server.lab.episodes.get_episode(saved["id"])
     assert ep.deleted_at is not None and ep.path is not None and not Path(ep.path).exists()
 
 
@@ -166,7 +166,7 @@ def test_an_episode_in_a_dataset_being_built_stays(live_server: LiveServer, api:
         ds_id = ds.id
     r = api.delete(f"/api/v1/episodes/{saved['id']}")
     assert r.status_code == 409 and f"[{ds_id}]" in r.json()["detail"]
-    ep_now = live_server.lab.get_episode(saved["id"])
+    ep_now = live_server.lab.episodes.get_episode(saved["id"])
     assert ep_now.deleted_at is None and ep_now.path is not None and Path(ep_now.path).is_dir()
 
 
@@ -175,17 +175,17 @@ def test_a_delete_the_database_does_not_take_puts_the_files_back(
 ) -> None:
     sess = _session(api)
     saved = _recorded_episode(api, sess["id"], "save")
-    folder = Path(live_server.lab.get_episode(saved["id"]).path or "")
+    folder = Path(live_server.lab.episodes.get_episode(saved["id"]).path or "")
     files = sorted(p.name for p in folder.iterdir())
 
     def failing_audit(*args: Any, **kwargs: Any) -> None:
         raise RuntimeError("database is locked")
 
-    monkeypatch.setattr(live_server.lab, "_audit", failing_audit)
+    monkeypatch.setattr("app.services.episodes.add_audit", failing_audit)
     with pytest.raises(RuntimeError, match="locked"):
-        live_server.lab.delete_episode("pytest", saved["id"])
+        live_server.lab.episodes.delete_episode("pytest", saved["id"])
     monkeypatch.undo()
     assert sorted(p.name for p in folder.iterdir()) == files  # where the row says they are
-    assert live_server.lab.get_episode(saved["id"]).deleted_at is None
+    assert live_server.lab.episodes.get_episode(saved["id"]).deleted_at is None
     assert api.delete(f"/api/v1/episodes/{saved['id']}").status_code == 200  # and it can be deleted after all
     assert api.post(f"/api/v1/episodes/{saved['id']}/restore").status_code == 200

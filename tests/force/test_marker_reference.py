@@ -219,7 +219,7 @@ def test_another_sensor_reads_shear_with_its_own_reference() -> None:
 
 
 def test_the_server_preloads_the_estimator_of_a_sensor_with_its_own_reference() -> None:
-    from app.services.rig_adapters import preload_sensor_estimator
+    from app.services.default_adapters import preload_sensor_estimator
     from farm_core.force import estimator as estimator_module
 
     other = _other_sensor(seed=2)

@@ -19,8 +19,8 @@ from app.bench.stream import ViserClient, image_arrivals
 from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
 from app.live.poses import T_to_wxyz_pos
 from app.live.streams import IMAGE_STREAMS
-from app.services.adapters import RecordingRequest
-from app.services.lab_runtime import EpisodeEnd, LabRuntime
+from app.services.activities import RecordingRequest
+from app.services.rig_runtime import EpisodeEnd, RigRuntime
 from farm_core.recording import read_episode
 from farm_core.rig import Rig, RigConfig, build_rig
 
@@ -126,7 +126,7 @@ def test_default_weights_path_is_the_estimators() -> None:
 
 
 def test_recording_by_hand_in_simulation(tmp_path: Path) -> None:
-    runtime = LabRuntime(_rig)
+    runtime = RigRuntime(_rig)
     runtime.start()
     assert str(runtime.state) == "idle", runtime.snapshot().message
     view = LiveView(runtime, _config(tmp_path))
@@ -194,7 +194,7 @@ def test_recording_by_hand_in_simulation(tmp_path: Path) -> None:
 
 
 def test_hand_control_refuses_without_a_person_or_after_estop(tmp_path: Path) -> None:
-    runtime = LabRuntime(_rig)
+    runtime = RigRuntime(_rig)
     runtime.start()
     view = LiveView(runtime, _config(tmp_path))
     client = ViserClient(f"ws://127.0.0.1:{view.port}", lambda _m, _t: None).start()
@@ -232,7 +232,7 @@ def test_hand_control_refuses_without_a_person_or_after_estop(tmp_path: Path) ->
 def test_hand_control_ends_when_the_gripper_fails_and_the_images_keep_flowing(tmp_path: Path) -> None:
     """A gripper that stops answering (unplugged) refuses the hand controller's command: hand control
     switches off and says why, and the tactile and force images go on at the sensor's rate."""
-    runtime = LabRuntime(_rig)
+    runtime = RigRuntime(_rig)
     runtime.start()
     view = LiveView(runtime, _config(tmp_path, resend_unchanged=True))
     arrivals, on_message = image_arrivals(view)

@@ -34,7 +34,7 @@ def exchange_login_token(lab: LabDep, login: VerifiedToken) -> TokenOut:
         assert row is not None
         name = f"{row.name} (login)"
         secret = create_token(s, name)
-    lab.audit(name, "auth.login", "token", login.id)
+    lab.audit.record(name, "auth.login", "token", login.id)
     return TokenOut(token=secret, name=name)
 
 

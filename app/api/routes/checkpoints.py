@@ -20,12 +20,12 @@ Offset = Annotated[int, Query(ge=0, le=10_000_000)]
 def list_checkpoints(
     lab: LabDep, token: TokenDep, job_id: IdQuery = None, limit: Limit = 100, offset: Offset = 0
 ) -> list[CheckpointOut]:
-    return [CheckpointOut.model_validate(c) for c in lab.list_checkpoints(job_id, limit, offset)]
+    return [CheckpointOut.model_validate(c) for c in lab.checkpoints.list_checkpoints(job_id, limit, offset)]
 
 
 @router.get("/{checkpoint_id}", response_model=CheckpointOut, responses=error_responses(404))
 def get_checkpoint(checkpoint_id: IdPath, lab: LabDep, token: TokenDep) -> CheckpointOut:
-    return CheckpointOut.model_validate(lab.get_checkpoint(checkpoint_id))
+    return CheckpointOut.model_validate(lab.checkpoints.get_checkpoint(checkpoint_id))
 
 
 @router.post(
@@ -36,4 +36,6 @@ def get_checkpoint(checkpoint_id: IdPath, lab: LabDep, token: TokenDep) -> Check
     responses=error_responses(409, 422),
 )
 def register_checkpoint(body: CheckpointIn, lab: LabDep, token: TokenDep) -> CheckpointOut:
-    return CheckpointOut.model_validate(lab.register_checkpoint(token.name, body.path, body.name, body.variant))
+    return CheckpointOut.model_validate(
+        lab.checkpoints.register_checkpoint(token.name, body.path, body.name, body.variant)
+    )

@@ -20,7 +20,7 @@ Offset = Annotated[int, Query(ge=0, le=10_000_000)]
 def dataset_out(lab: LabDep, ds: Dataset) -> DatasetOut:
     out = DatasetOut.model_validate(ds)
     out.episode_ids = [e.id for e in ds.episodes]
-    out.job_id = lab.dataset_job_id(ds.id)
+    out.job_id = lab.datasets.dataset_job_id(ds.id)
     return out
 
 
@@ -32,15 +32,17 @@ def dataset_out(lab: LabDep, ds: Dataset) -> DatasetOut:
     responses=error_responses(404, 422),
 )
 def build_dataset(body: DatasetIn, lab: LabDep, token: TokenDep) -> DatasetOut:
-    ds = lab.build_dataset(token.name, body.name, body.variant, body.episode_ids, body.session_id, body.only_successful)
+    ds = lab.datasets.build_dataset(
+        token.name, body.name, body.variant, body.episode_ids, body.session_id, body.only_successful
+    )
     return dataset_out(lab, ds)
 
 
 @router.get("", response_model=list[DatasetOut])
 def list_datasets(lab: LabDep, token: TokenDep, limit: Limit = 100, offset: Offset = 0) -> list[DatasetOut]:
-    return [dataset_out(lab, lab.get_dataset(d.id)) for d in lab.list_datasets(limit, offset)]
+    return [dataset_out(lab, lab.datasets.get_dataset(d.id)) for d in lab.datasets.list_datasets(limit, offset)]
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, responses=error_responses(404))
 def get_dataset(dataset_id: IdPath, lab: LabDep, token: TokenDep) -> DatasetOut:
-    return dataset_out(lab, lab.get_dataset(dataset_id))
+    return dataset_out(lab, lab.datasets.get_dataset(dataset_id))

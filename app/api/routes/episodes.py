@@ -27,11 +27,11 @@ StatusQ = Annotated[str | None, Query(pattern="^(recording|saved|discarded|incom
     responses=error_responses(404, 409, 422, 503),
 )
 def start_episode(body: EpisodeStart, lab: LabDep, token: TokenDep) -> EpisodeOut:
-    return EpisodeOut.model_validate(lab.start_episode(token.name, body.session_id, body.operator, body.seed))
+    return EpisodeOut.model_validate(lab.episodes.start_episode(token.name, body.session_id, body.operator, body.seed))
 
 
 def _finish(action: str, episode_id: IdPath, lab: LabDep, token: TokenDep) -> EpisodeOut:
-    return EpisodeOut.model_validate(lab.finish_episode(token.name, episode_id, action))
+    return EpisodeOut.model_validate(lab.episodes.finish_episode(token.name, episode_id, action))
 
 
 @router.post("/{episode_id}/save", response_model=EpisodeOut, responses=error_responses(404, 409))
@@ -62,13 +62,13 @@ def list_episodes(
     limit: Limit = 100,
     offset: Offset = 0,
 ) -> list[EpisodeOut]:
-    rows = lab.list_episodes(session_id, status, include_deleted, limit, offset)
+    rows = lab.episodes.list_episodes(session_id, status, include_deleted, limit, offset)
     return [EpisodeOut.model_validate(e) for e in rows]
 
 
 @router.get("/{episode_id}", response_model=EpisodeOut, responses=error_responses(404))
 def get_episode(episode_id: IdPath, lab: LabDep, token: TokenDep) -> EpisodeOut:
-    return EpisodeOut.model_validate(lab.get_episode(episode_id))
+    return EpisodeOut.model_validate(lab.episodes.get_episode(episode_id))
 
 
 @router.patch("/{episode_id}", response_model=EpisodeOut, responses=error_responses(404, 409, 422))
@@ -76,24 +76,24 @@ def update_episode(episode_id: IdPath, body: EpisodeUpdate, lab: LabDep, token: 
     """Set the success label and/or the notes (only the fields sent change) of a saved or incomplete episode
     that is not in the trash (409 otherwise)."""
     fields = body.model_dump(exclude_unset=True)
-    return EpisodeOut.model_validate(lab.update_episode(token.name, episode_id, fields))
+    return EpisodeOut.model_validate(lab.episodes.update_episode(token.name, episode_id, fields))
 
 
 @router.put("/{episode_id}/label", response_model=EpisodeOut, responses=error_responses(404, 409))
 def label_episode(episode_id: IdPath, body: EpisodeLabel, lab: LabDep, token: TokenDep) -> EpisodeOut:
     """Label the episode a success (true), a failure (false), or clear the label (null)."""
-    return EpisodeOut.model_validate(lab.update_episode(token.name, episode_id, {"success": body.success}))
+    return EpisodeOut.model_validate(lab.episodes.update_episode(token.name, episode_id, {"success": body.success}))
 
 
 @router.delete("/{episode_id}", response_model=EpisodeOut, responses=error_responses(404, 409))
 def delete_episode(episode_id: IdPath, lab: LabDep, token: TokenDep) -> EpisodeOut:
     """Move the episode's files to the trash; POST .../restore undoes it."""
-    return EpisodeOut.model_validate(lab.delete_episode(token.name, episode_id))
+    return EpisodeOut.model_validate(lab.episodes.delete_episode(token.name, episode_id))
 
 
 @router.post("/{episode_id}/restore", response_model=EpisodeOut, responses=error_responses(404, 409))
 def restore_episode(episode_id: IdPath, lab: LabDep, token: TokenDep) -> EpisodeOut:
-    return EpisodeOut.model_validate(lab.restore_episode(token.name, episode_id))
+    return EpisodeOut.model_validate(lab.episodes.restore_episode(token.name, episode_id))
 
 
 @router.get(
@@ -103,5 +103,5 @@ def restore_episode(episode_id: IdPath, lab: LabDep, token: TokenDep) -> Episode
     responses={200: {"content": {"application/octet-stream": {}}}, **error_responses(404, 409)},
 )
 def download_mcap(episode_id: IdPath, lab: LabDep, token: TokenDep) -> FileResponse:
-    path = lab.episode_mcap(episode_id)
+    path = lab.episodes.episode_mcap(episode_id)
     return FileResponse(path, media_type="application/octet-stream", filename=f"episode-{episode_id}.mcap")

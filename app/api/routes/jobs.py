@@ -41,29 +41,29 @@ POLL_S = 0.2
 def create_training_job(body: TrainingIn, lab: LabDep, token: TokenDep) -> JobOut:
     """Dataset builds are jobs too, started by ``POST /datasets``; this starts a training job."""
     return JobOut.model_validate(
-        lab.create_training_job(token.name, body.dataset_id, body.variant, body.preset, body.steps)
+        lab.jobs.create_training_job(token.name, body.dataset_id, body.variant, body.preset, body.steps)
     )
 
 
 @router.get("/jobs", response_model=list[JobOut], summary="jobs, newest first (training and dataset builds)")
 def list_jobs(lab: LabDep, token: TokenDep, kind: KindQ = None, limit: Limit = 100, offset: Offset = 0) -> list[JobOut]:
-    return [JobOut.model_validate(j) for j in lab.list_jobs(kind, limit, offset)]
+    return [JobOut.model_validate(j) for j in lab.jobs.list_jobs(kind, limit, offset)]
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=error_responses(404))
 def get_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
-    return JobOut.model_validate(lab.get_job(job_id))
+    return JobOut.model_validate(lab.jobs.get_job(job_id))
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobOut, responses=error_responses(404, 409))
 def cancel_job(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobOut:
     """Stop the worker (SIGTERM, then SIGKILL); checkpoints a training job wrote so far stay registered."""
-    return JobOut.model_validate(lab.cancel_job(token.name, job_id))
+    return JobOut.model_validate(lab.jobs.cancel_job(token.name, job_id))
 
 
 @router.get("/jobs/{job_id}/events", responses={**SSE_DOC, **error_responses(404)})
 async def job_events(job_id: IdPath, request: Request, lab: LabDep, token: TokenDep) -> EventSourceResponse:
-    await run_in_threadpool(lab.get_job, job_id)
+    await run_in_threadpool(lab.jobs.get_job, job_id)
     return EventSourceResponse(job_stream(request, lab, job_id), ping=15)
 
 
@@ -73,8 +73,8 @@ def get_job_log(job_id: IdPath, lab: LabDep, token: TokenDep) -> JobLog:
 
 
 def job_log(lab: LabDep, job_id: IdPath) -> JobLog:
-    job = lab.get_job(job_id)
-    live = lab.jobs.live(job_id)
+    job = lab.jobs.get_job(job_id)
+    live = lab.job_manager.live(job_id)
     lines = [s for _, s in live.lines_after(0)] if live is not None else job.log.splitlines()
     return JobLog(job_id=job_id, lines=lines)
 
@@ -83,9 +83,9 @@ async def job_stream(request: Request, lab: LabDep, job_id: IdPath) -> AsyncIter
     """Log lines and progress while the job runs, then ``end`` with the final row."""
     last_seq, last_line = -1, 0
     while not await request.is_disconnected():
-        live = lab.jobs.live(job_id)
+        live = lab.job_manager.live(job_id)
         if live is None:  # finished before this server started: replay the stored tail
-            job = await run_in_threadpool(lab.get_job, job_id)
+            job = await run_in_threadpool(lab.jobs.get_job, job_id)
             for line in job.log.splitlines():
                 yield {"event": "log", "data": line}
             yield {"event": "end", "data": JobOut.model_validate(job).model_dump_json()}
@@ -100,7 +100,7 @@ async def job_stream(request: Request, lab: LabDep, job_id: IdPath) -> AsyncIter
                 progress = {"status": str(live.status), "progress": live.progress, "metrics": dict(live.metrics)}
             yield {"event": "progress", "data": json.dumps(progress)}
         if done:
-            job = await run_in_threadpool(lab.get_job, job_id)
+            job = await run_in_threadpool(lab.jobs.get_job, job_id)
             yield {"event": "end", "data": JobOut.model_validate(job).model_dump_json()}
             return
         await asyncio.sleep(POLL_S)

@@ -13,7 +13,7 @@ from sse_starlette import EventSourceResponse
 from app.api.deps import LabDep, TokenDep, UrgentTokenDep
 from app.api.errors import error_responses
 from app.api.schemas import EstopIn, EstopOut, RigStatus
-from app.services.lab_runtime import RuntimeEvent
+from app.services.rig_runtime import RuntimeEvent
 
 router = APIRouter(prefix="/rig", tags=["rig"], responses=error_responses(401))
 
@@ -35,7 +35,7 @@ async def estop(
 ) -> EstopOut:
     # runs on the event loop on purpose: it never waits for the thread pool or a command lock
     took_s = lab.runtime.estop((body.reason if body else "emergency stop") + f" (by {token.name})")
-    background.add_task(lab.audit, token.name, "rig.estop")
+    background.add_task(lab.audit.record, token.name, "rig.estop")
     return EstopOut(state=str(lab.runtime.state), took_ms=took_s * 1e3)
 
 
@@ -47,7 +47,7 @@ async def estop(
 )
 def reset(lab: LabDep, token: TokenDep) -> RigStatus:
     lab.runtime.reset()
-    lab.audit(token.name, "rig.reset")
+    lab.audit.record(token.name, "rig.reset")
     return _status(lab)
 
 

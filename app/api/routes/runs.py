@@ -24,7 +24,7 @@ def rollout_out(r: Rollout) -> RolloutOut:
 
 @router.post("/deployment-runs", response_model=RunOut, status_code=201, responses=error_responses(404, 422))
 def create_run(body: RunIn, lab: LabDep, token: TokenDep) -> RunOut:
-    run = lab.create_run(
+    run = lab.runs.create_run(
         token.name,
         body.name,
         body.task,
@@ -39,12 +39,12 @@ def create_run(body: RunIn, lab: LabDep, token: TokenDep) -> RunOut:
 
 @router.get("/deployment-runs", response_model=list[RunOut])
 def list_runs(lab: LabDep, token: TokenDep, limit: Limit = 100, offset: Offset = 0) -> list[RunOut]:
-    return [RunOut.model_validate(r) for r in lab.list_runs(limit, offset)]
+    return [RunOut.model_validate(r) for r in lab.runs.list_runs(limit, offset)]
 
 
 @router.get("/deployment-runs/{run_id}", response_model=RunOut, responses=error_responses(404))
 def get_run(run_id: IdPath, lab: LabDep, token: TokenDep) -> RunOut:
-    return RunOut.model_validate(lab.get_run(run_id))
+    return RunOut.model_validate(lab.runs.get_run(run_id))
 
 
 @router.post(
@@ -54,30 +54,30 @@ def get_run(run_id: IdPath, lab: LabDep, token: TokenDep) -> RunOut:
     responses=error_responses(404, 409, 503),
 )
 def start_run(run_id: IdPath, lab: LabDep, token: TokenDep) -> RunOut:
-    return RunOut.model_validate(lab.start_run(token.name, run_id))
+    return RunOut.model_validate(lab.runs.start_run(token.name, run_id))
 
 
 @router.post("/deployment-runs/{run_id}/stop", response_model=RunOut, responses=error_responses(404, 409))
 def stop_run(run_id: IdPath, lab: LabDep, token: TokenDep) -> RunOut:
-    return RunOut.model_validate(lab.stop_run(token.name, run_id))
+    return RunOut.model_validate(lab.runs.stop_run(token.name, run_id))
 
 
 @router.get("/deployment-runs/{run_id}/rollouts", response_model=list[RolloutOut], responses=error_responses(404))
 def list_rollouts(run_id: IdPath, lab: LabDep, token: TokenDep) -> list[RolloutOut]:
-    return [rollout_out(r) for r in lab.list_rollouts(run_id)]
+    return [rollout_out(r) for r in lab.runs.list_rollouts(run_id)]
 
 
 @router.get("/deployment-runs/{run_id}/metrics", response_model=RunMetricsOut, responses=error_responses(404))
 def run_metrics(run_id: IdPath, lab: LabDep, token: TokenDep) -> RunMetricsOut:
     """Success rate over labelled rollouts (manual label over automatic) with its 95 % Wilson interval, W1."""
-    return RunMetricsOut.model_validate(asdict(lab.run_metrics(run_id)))
+    return RunMetricsOut.model_validate(asdict(lab.runs.run_metrics(run_id)))
 
 
 @router.get("/rollouts/{rollout_id}", response_model=RolloutOut, responses=error_responses(404))
 def get_rollout(rollout_id: IdPath, lab: LabDep, token: TokenDep) -> RolloutOut:
-    return rollout_out(lab.get_rollout(rollout_id))
+    return rollout_out(lab.runs.get_rollout(rollout_id))
 
 
 @router.put("/rollouts/{rollout_id}/label", response_model=RolloutOut, responses=error_responses(404))
 def label_rollout(rollout_id: IdPath, body: RolloutLabel, lab: LabDep, token: TokenDep) -> RolloutOut:
-    return rollout_out(lab.label_rollout(token.name, rollout_id, body.outcome, body.notes))
+    return rollout_out(lab.runs.label_rollout(token.name, rollout_id, body.outcome, body.notes))

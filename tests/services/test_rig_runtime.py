@@ -11,9 +11,9 @@ from typing import Any
 import pytest
 
 from app.main import rig_config
-from app.services.adapters import RolloutRequest, RolloutResult
+from app.services.activities import RolloutRequest, RolloutResult
 from app.services.errors import ConflictError
-from app.services.lab_runtime import LabRuntime, RuntimeEvent, RuntimeState
+from app.services.rig_runtime import RigRuntime, RuntimeEvent, RuntimeState
 from farm_core.rig import build_rig
 from tests.api.conftest import TEST_RIG_TOML
 
@@ -21,16 +21,16 @@ ESTOP_LIMIT_S = 0.050
 
 
 @pytest.fixture()
-def runtime(tmp_path: Path) -> Iterator[LabRuntime]:
+def runtime(tmp_path: Path) -> Iterator[RigRuntime]:
     rig_file = tmp_path / "rig.toml"
     rig_file.write_text(TEST_RIG_TOML)
-    rt = LabRuntime(lambda: build_rig(rig_config(str(rig_file))))
+    rt = RigRuntime(lambda: build_rig(rig_config(str(rig_file))))
     rt.start()
     yield rt
     rt.close()
 
 
-def test_starts_idle_with_a_streaming_rig(runtime: LabRuntime) -> None:
+def test_starts_idle_with_a_streaming_rig(runtime: RigRuntime) -> None:
     assert runtime.state == RuntimeState.idle
     assert runtime.rig is not None and runtime.rig.extras["world"].realtime
     n0 = runtime.snapshot().devices["tactile"]["samples"]
@@ -40,7 +40,7 @@ def test_starts_idle_with_a_streaming_rig(runtime: LabRuntime) -> None:
     assert runtime.snapshot().devices["tactile"]["samples"] > n0 + 2, "the simulated rig does not stream"
 
 
-def test_estop_makes_the_rig_safe_within_50ms_while_it_streams(runtime: LabRuntime) -> None:
+def test_estop_makes_the_rig_safe_within_50ms_while_it_streams(runtime: RigRuntime) -> None:
     rig = runtime.rig
     assert rig is not None and rig.gripper is not None and rig.arm is not None
     world = rig.extras["world"]
@@ -77,7 +77,7 @@ def test_estop_makes_the_rig_safe_within_50ms_while_it_streams(runtime: LabRunti
     assert kinds.count("estop") == 20
 
 
-def test_commands_conflict_with_the_state(runtime: LabRuntime) -> None:
+def test_commands_conflict_with_the_state(runtime: RigRuntime) -> None:
     with pytest.raises(ConflictError):
         runtime.reset()  # nothing to reset
     with pytest.raises(ConflictError):
@@ -99,7 +99,7 @@ class SlowRollouts:
         return RolloutResult(index, request.seed + index, not stop.is_set(), None, -1.0, self.seconds)
 
 
-def test_one_command_at_a_time_and_estop_always_accepted(runtime: LabRuntime, tmp_path: Path) -> None:
+def test_one_command_at_a_time_and_estop_always_accepted(runtime: RigRuntime, tmp_path: Path) -> None:
     slow = SlowRollouts(5.0)
     runtime.adapters.rollout = slow
     done: list[tuple[int, str, str | None]] = []
@@ -125,7 +125,7 @@ def test_an_unavailable_rig_reports_why(tmp_path: Path) -> None:
     def broken() -> Any:
         raise OSError("no such device /dev/ttyUSB7")
 
-    rt = LabRuntime(broken)
+    rt = RigRuntime(broken)
     rt.start()
     assert rt.state == RuntimeState.unavailable
     assert "ttyUSB7" in (rt.snapshot().message or "")

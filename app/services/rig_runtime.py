@@ -8,8 +8,8 @@ the running activity to end.
 
 States: ``unavailable`` (rig not connected), ``idle``, ``recording``, ``rollout``, ``estopped``.
 
-Live views attach with :meth:`LabRuntime.subscribe`: every state change, episode and rollout event is
-published to the subscribers as a :class:`RuntimeEvent`, and :attr:`LabRuntime.rig` gives direct read
+Live views attach with :meth:`RigRuntime.subscribe`: every state change, episode and rollout event is
+published to the subscribers as a :class:`RuntimeEvent`, and :attr:`RigRuntime.rig` gives direct read
 access to the devices' latest samples.
 """
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
-from app.services.adapters import (
+from app.services.activities import (
     EpisodeFiles,
     RecorderSession,
     RecordingRequest,
@@ -32,8 +32,8 @@ from app.services.adapters import (
     RolloutResult,
     StopSignal,
 )
+from app.services.default_adapters import RuntimeAdapters
 from app.services.errors import ConflictError, UnavailableError
-from app.services.rig_adapters import RuntimeAdapters
 from farm_core.errors import FarmError
 from farm_core.rig import Rig
 
@@ -108,7 +108,7 @@ class _Rollouts:
     index: int | None = None
 
 
-class LabRuntime:
+class RigRuntime:
     """Owns the rig; see the module docstring for the rules."""
 
     def __init__(self, rig_factory: Callable[[], Rig], adapters: RuntimeAdapters | None = None) -> None:

@@ -1,7 +1,7 @@
 """The types of the small adapter functions that plug the robotics library into the lab runtime.
 
 The runtime never imports the recorder, the scripted experts or the policy runner directly; it calls the
-three functions of :class:`app.services.rig_adapters.RuntimeAdapters`. The defaults bind
+three functions of :class:`app.services.default_adapters.RuntimeAdapters`. The defaults bind
 ``farm_core.recording`` (the multi-stream recorder), ``sim`` (scripted experts, the simulated tasks) and
 ``farm_core.eval`` via ``farm eval``'s library path (rollouts). Each is imported when first used, so the
 server starts (and answers 503 with a message for the missing part) even where a part is not installed.

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from app.services.adapters import (
+from app.services.activities import (
     EpisodeFiles,
     OperatorFn,
     RecorderFactory,
