@@ -87,7 +87,7 @@ def test_estop_takes_effect_within_50ms_under_load(live_server: LiveServer, api:
         load.wait()
     ms = sorted(round(x * 1e3, 1) for x in latencies)
     # end to end over HTTP on a shared 2-core machine: the median must meet the limit; the rig-side
-    # guarantee (command handled -> torque off) is checked strictly in tests/services/test_lab_runtime.py
+    # guarantee (command handled -> torque off) is checked strictly in tests/services/test_rig_runtime.py
     assert ms[len(ms) // 2] < ESTOP_LIMIT_S * 1e3, f"e-stop latencies {ms} ms (request sent -> torque off)"
     assert ms[-1] < 10 * ESTOP_LIMIT_S * 1e3, f"e-stop latencies {ms} ms"
 
