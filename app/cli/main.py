@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from app.jobs.events import EventWriter
 from farm_core.errors import FarmError
 
 #: subcommand modules under app.cli.commands, in help order, with their one-line help. Only the module
@@ -65,23 +66,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     # one line per HTTP request drowns the progress of commands that are HTTP clients
     logging.getLogger("httpx").setLevel(logging.DEBUG if args.verbose else logging.WARNING)
     handler: Callable[[argparse.Namespace], Any] = args.handler
+    events = EventWriter.from_env()  # run as a job, a failure is an error event too
     try:
         rc = handler(args)
     except FarmError as err:
+        events.error(err)
         sys.stderr.write(f"farm {args.command}: error: {err}\n")
         return 2
     except ValueError as err:
         from pydantic import ValidationError
 
         if not isinstance(err, ValidationError):
+            events.error(err)
             raise
         # a setting (an option or a FARM_* variable) the server's Settings refuse
         problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
+        events.error(f"bad setting (option or FARM_* variable): {problems}", kind="SettingsError")
         sys.stderr.write(f"farm {args.command}: error: bad setting (option or FARM_* variable): {problems}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
+    except Exception as err:  # a bug: the traceback follows on standard error
+        events.error(err)
+        raise
     return int(rc or 0)
 
 

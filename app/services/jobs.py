@@ -2,9 +2,9 @@
 
 A job is a command line (``python -m app.cli.main train ... --json`` and the like) started in its own
 process group, never in the server's event loop or control loop. Its standard output and error are read
-line by line (``\\r`` ends a line too, so tqdm bars count): JSON objects are progress and metrics
-(``{"progress": 0.4}``, ``{"step": 10, "total_steps": 100, "loss": 0.3}``, ``{"event": "checkpoint",
-"path": ...}``), the last JSON object on standard output is the job's result, everything else is log.
+line by line (``\\r`` ends a line too, so tqdm bars count). What the job manager learns from a worker
+comes only from the typed events of :mod:`app.jobs.events` on its standard output (progress, metrics,
+checkpoints, an error, the result); a malformed event is logged and skipped, and every other line is log.
 
 Progress, metrics and log lines are kept in memory for live streaming (:class:`JobLive`) and written to
 the database at most every ``flush_interval_s``; the full log also goes to ``<out_dir>/job.log``.
@@ -20,7 +20,6 @@ import contextlib
 import json
 import logging
 import os
-import re
 import signal
 import subprocess
 import threading
@@ -38,12 +37,21 @@ from sqlalchemy.orm import Session
 from app.db.base import utcnow
 from app.db.models import Checkpoint, Job, JobStatus
 from app.db.session import Database
+from app.jobs.events import (
+    JOB_ENV,
+    CheckpointEvent,
+    ErrorEvent,
+    Event,
+    MetricEvent,
+    ProgressEvent,
+    ResultEvent,
+    parse_event,
+)
 from app.services.errors import ConflictError, NotFoundError
 
 log = logging.getLogger(__name__)
 
-#: environment variable naming the job in its worker process (lets a restarted server find orphans)
-JOB_ENV = "FARM_JOB_ID"
+__all__ = ["JOB_ENV", "JobLive", "JobManager", "find_checkpoints", "register_checkpoints"]
 LOG_TAIL_LINES = 400
 LIVE_LOG_LINES = 5000
 METRICS_HISTORY = 5000
@@ -56,12 +64,17 @@ class JobLive:
     job_id: int
     status: str = JobStatus.queued
     progress: float = 0.0
+    #: the latest value of every metric, and the metric records (``{"step": s, **values}``) in order
     metrics: dict[str, Any] = field(default_factory=dict)
     history: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=METRICS_HISTORY))
     lines: deque[tuple[int, str]] = field(default_factory=lambda: deque(maxlen=LIVE_LOG_LINES))
     line_count: int = 0
     result: dict[str, Any] = field(default_factory=dict)
-    checkpoints: list[dict[str, Any]] = field(default_factory=list)
+    checkpoints: list[CheckpointEvent] = field(default_factory=list)
+    #: the worker's error event, if it sent one
+    error: ErrorEvent | None = None
+    #: the message of the latest progress event
+    message: str | None = None
     cancel_requested: bool = False
     stopped_by_shutdown: bool = False
     process: subprocess.Popen[bytes] | None = None
@@ -79,43 +92,34 @@ class JobLive:
         with self.lock:
             return [(i, s) for i, s in self.lines if i > n]
 
+    def apply(self, event: Event) -> None:
+        """Take in one event of the worker."""
+        with self.lock:
+            if isinstance(event, ProgressEvent):
+                self.progress = event.fraction
+                self.message = event.message
+            elif isinstance(event, MetricEvent):
+                self.metrics.update(event.values)
+                self.history.append({"step": event.step, **event.values})
+            elif isinstance(event, CheckpointEvent):
+                self.checkpoints.append(event)
+            elif isinstance(event, ErrorEvent):
+                self.error = event
+            elif isinstance(event, ResultEvent):
+                self.result = dict(event.data)
+            self.seq += 1
+
+    def metrics_at(self, step: int) -> dict[str, float]:
+        """The metric values recorded at ``step`` (empty when none were)."""
+        with self.lock:
+            for rec in reversed(self.history):
+                if rec.get("step") == step:
+                    return {k: v for k, v in rec.items() if k != "step"}
+        return {}
+
 
 #: called after a job's process ended (any status) with a DB session, the job row and its live state
 Finisher = Callable[[Session, Job, JobLive], object]
-
-
-def parse_progress(obj: dict[str, Any]) -> float | None:
-    """Progress in [0, 1] from a JSON line: ``progress``/``fraction``, or ``step`` over a total."""
-    for key in ("progress", "fraction"):
-        val = obj.get(key)
-        if isinstance(val, int | float) and not isinstance(val, bool):
-            return float(min(1.0, max(0.0, val if val <= 1.0 else val / 100.0)))
-    step = obj.get("step")
-    for key in ("total_steps", "steps", "total"):
-        total = obj.get(key)
-        if isinstance(step, int | float) and isinstance(total, int | float) and total > 0:
-            return float(min(1.0, max(0.0, step / total)))
-    return None
-
-
-_TQDM = re.compile(r"(\d+)%\|.*?\|\s*(\d+)/(\d+)")
-
-
-def parse_tqdm(line: str) -> float | None:
-    """Progress in [0, 1] from a tqdm bar line (``' 45%|####  | 135/300 [...]'``), else None."""
-    m = _TQDM.search(line)
-    if m is None:
-        return None
-    done, total = int(m.group(2)), int(m.group(3))
-    return min(1.0, done / total) if total > 0 else None
-
-
-def _numeric_items(obj: dict[str, Any]) -> dict[str, float]:
-    return {
-        k: float(v)
-        for k, v in obj.items()
-        if isinstance(v, int | float) and not isinstance(v, bool) and k not in ("progress", "fraction")
-    }
 
 
 def find_checkpoints(out_dir: Path) -> list[Path]:
@@ -132,34 +136,33 @@ def find_checkpoints(out_dir: Path) -> list[Path]:
 
 def register_checkpoints(s: Session, job: Job, live: JobLive | None) -> list[Checkpoint]:
     """Make the job's checkpoint rows match its files: add those on disk, drop rows whose files vanished."""
-    paths: dict[str, dict[str, Any]] = {}
+    paths: dict[str, CheckpointEvent | None] = {}
     if job.out_dir:
         for folder in find_checkpoints(Path(job.out_dir)):
-            paths[str(folder.resolve())] = {}
-    for info in live.checkpoints if live else []:
-        p = Path(str(info.get("path", "")))
+            paths[str(folder.resolve())] = None
+    for reported in live.checkpoints if live else []:
+        p = Path(reported.path)
         if p.exists():
             folder = p if p.is_dir() else p.parent
-            paths.setdefault(str(folder.resolve()), {}).update(info)
+            paths[str(folder.resolve())] = reported
     existing = {c.path: c for c in s.scalars(select(Checkpoint).where(Checkpoint.job_id == job.id))}
     for path, c in list(existing.items()):
         if not Path(path).exists():
             s.delete(c)
             del existing[path]
     out: list[Checkpoint] = list(existing.values())
-    for path, info in paths.items():
+    for path, event in paths.items():
         if path in existing:
             continue
         if s.scalar(select(Checkpoint).where(Checkpoint.path == path)) is not None:
             continue
-        step = info.get("step")
         ck = Checkpoint(
             job_id=job.id,
             name=f"job{job.id}-{Path(path).name}",
             variant=job.params.get("variant"),
             path=path,
-            step=int(step) if isinstance(step, int | float) else _step_from_config(Path(path)),
-            metrics={k: v for k, v in info.items() if k not in ("path", "event", "step")},
+            step=event.step if event is not None else _step_from_config(Path(path)),
+            metrics=live.metrics_at(event.step) if event is not None and live is not None else {},
         )
         s.add(ck)
         out.append(ck)
@@ -304,7 +307,6 @@ class JobManager:
             argv = list(job.command)
             out_dir = Path(job.out_dir) if job.out_dir else None
             cwd = job.params.get("cwd")
-            metrics_file = Path(job.params["metrics_file"]) if job.params.get("metrics_file") else None
         if live.cancel_requested:
             self._finish(live, JobStatus.cancelled, None, "cancelled before it started")
             return
@@ -339,26 +341,18 @@ class JobManager:
             job.status = JobStatus.running
             job.pid = proc.pid
             job.started_at = utcnow()
-        last_json: list[dict[str, Any]] = []
         stderr_tail: deque[str] = deque(maxlen=20)
 
         def on_line(stream: str, line: str) -> None:
             if log_file is not None:
-                log_file.write(line + "\n")
-            obj = _json_object(line)
-            if obj is None:
-                prog = parse_tqdm(line)
-                if prog is not None:
-                    with live.lock:
-                        live.progress = max(live.progress, prog)
-                live.add_line(line)
-                if stream == "stderr":
-                    stderr_tail.append(line)
+                log_file.write(line + "\n")  # the raw output, events included
+            event = parse_event(line) if stream == "stdout" else None
+            if event is not None:
+                live.apply(event)
                 return
-            self._on_json(live, obj)
-            if stream == "stdout":
-                last_json.append(obj)
             live.add_line(line)
+            if stream == "stderr":
+                stderr_tail.append(line)
 
         readers = [
             threading.Thread(target=_read_lines, args=(proc.stdout, "stdout", on_line), daemon=True),
@@ -367,32 +361,25 @@ class JobManager:
         for r in readers:
             r.start()
         flushed = -1
-        tail = _FileTail(metrics_file) if metrics_file is not None else None
         while proc.poll() is None:
             time.sleep(0.05)
-            if tail is not None:
-                for obj in tail.read_objects():
-                    self._on_json(live, obj)
             if live.seq != flushed and self._flush_due(live):
                 flushed = live.seq
                 self._flush(live)
-        if tail is not None:
-            for obj in tail.read_objects():
-                self._on_json(live, obj)
         for r in readers:
             r.join(timeout=5.0)
         if log_file is not None:
             log_file.close()
         rc = proc.returncode
-        if last_json:
-            live.result = last_json[-1]
         if live.stopped_by_shutdown:
             status, message = JobStatus.failed, "the server stopped while the job ran; start it again"
         elif live.cancel_requested:
             status, message = JobStatus.cancelled, "cancelled"
         elif rc == 0:
             status, message = JobStatus.succeeded, None
-        else:
+        elif live.error is not None:
+            status, message = JobStatus.failed, f"worker exited with code {rc}: {live.error.message}"
+        else:  # no error event (a crash, a signal): the end of its standard error says why
             last = " | ".join(list(stderr_tail)[-3:])
             status, message = JobStatus.failed, f"worker exited with code {rc}" + (f": {last}" if last else "")
         self._finish(live, status, rc, message)
@@ -405,20 +392,6 @@ class JobManager:
             self._last_flush[live.job_id] = now
             return True
         return False
-
-    def _on_json(self, live: JobLive, obj: dict[str, Any]) -> None:
-        with live.lock:
-            prog = parse_progress(obj)
-            if prog is not None:
-                live.progress = prog
-            nums = _numeric_items(obj)
-            if nums:
-                live.metrics.update(nums)
-                live.history.append(nums)
-            if obj.get("event") == "checkpoint" or ("checkpoint" in obj and isinstance(obj["checkpoint"], str)):
-                path = obj.get("path") or obj.get("checkpoint")
-                live.checkpoints.append({**obj, "path": path})
-            live.seq += 1
 
     def _flush(self, live: JobLive) -> None:
         try:
@@ -477,43 +450,6 @@ class JobManager:
             with self._lock:
                 self._running.discard(live.job_id)
             self._schedule()
-
-
-class _FileTail:
-    """Reads the JSON objects appended to a JSON-lines file (a worker's metrics file) since the last read."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.offset = 0
-        self.partial = b""
-
-    def read_objects(self) -> list[dict[str, Any]]:
-        try:
-            with self.path.open("rb") as f:
-                f.seek(self.offset)
-                chunk = f.read()
-        except OSError:
-            return []
-        self.offset += len(chunk)
-        data = self.partial + chunk
-        *lines, self.partial = data.split(b"\n")
-        out = []
-        for raw in lines:
-            obj = _json_object(raw.decode("utf-8", errors="replace"))
-            if obj is not None:
-                out.append(obj)
-        return out
-
-
-def _json_object(line: str) -> dict[str, Any] | None:
-    text = line.strip()
-    if not (text.startswith("{") and text.endswith("}")):
-        return None
-    try:
-        obj = json.loads(text)
-    except ValueError:
-        return None
-    return obj if isinstance(obj, dict) else None
 
 
 def _read_lines(stream: IO[bytes] | None, name: str, on_line: Callable[[str, str], None]) -> None:

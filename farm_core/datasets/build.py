@@ -192,8 +192,10 @@ def build_dataset(
     out: str | Path,
     config: BuildConfig | None = None,
     progress: Callable[[str], None] | None = None,
+    on_episode: Callable[[int, int], None] | None = None,
 ) -> BuildResult:
-    """Build the ``variant`` dataset from ``episodes`` into ``out/dataset.zarr`` (see the module docstring)."""
+    """Build the ``variant`` dataset from ``episodes`` into ``out/dataset.zarr`` (see the module docstring);
+    ``on_episode(done, total)`` is called as each episode has been written."""
     cfg = config or BuildConfig()
     v = check_variant(variant)
     if cfg.image_size < 8:
@@ -253,6 +255,8 @@ def build_dataset(
                 },
             )
             reports.append({"episode": meta.episode_id, "steps": n, **synced.report, "sources": synced.sources})
+            if on_episode:
+                on_episode(i + 1, len(use))
         path = writer.close()
     return BuildResult(
         path=path.parent,

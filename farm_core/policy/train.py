@@ -462,11 +462,12 @@ class Trainer:
         self,
         progress: bool = True,
         on_metrics: Callable[[dict[str, Any]], None] | None = None,
+        on_checkpoint: Callable[[int, Path], None] | None = None,
     ) -> TrainResult:
         """Train up to ``train_config.steps``; logs every ``log_every``, saves every ``save_every`` and at
-        the end. Returns a summary; ``on_metrics`` gets every metrics record. In a data-parallel run rank 0
-        alone shows progress, writes metrics and checkpoints and calls ``on_metrics``; every rank returns
-        the same summary once rank 0 has saved."""
+        the end. Returns a summary; ``on_metrics`` gets every metrics record, ``on_checkpoint`` the step and
+        folder of every checkpoint saved. In a data-parallel run rank 0 alone shows progress, writes metrics
+        and checkpoints and calls the callbacks; every rank returns the same summary once rank 0 has saved."""
         cfg = self.tcfg
         main = self.dist.is_main
         start = self.step
@@ -513,8 +514,10 @@ class Trainer:
                     t_log = time.perf_counter()
                 if main and (self.step % cfg.save_every == 0 or self.step == cfg.steps):
                     checkpoint = self.save()
+                    if on_checkpoint is not None:
+                        on_checkpoint(self.step, checkpoint)
         bar.close()
-        return self._finish(start, first_loss, last_loss, checkpoint, metrics_path, t0)
+        return self._finish(start, first_loss, last_loss, checkpoint, metrics_path, t0, on_checkpoint)
 
     def _finish(
         self,
@@ -524,11 +527,14 @@ class Trainer:
         checkpoint: Path | None,
         metrics_path: Path,
         t0: float,
+        on_checkpoint: Callable[[int, Path], None] | None = None,
     ) -> TrainResult:
         """Save the initial state when nothing was trained or saved before (rank 0), wait for rank 0, and
         summarise the run."""
         if checkpoint is None and self.dist.is_main:
             checkpoint = self.save()
+            if on_checkpoint is not None:
+                on_checkpoint(self.step, checkpoint)
         barrier(self.dist, self.device)
         if not self.dist.is_main:
             checkpoint = latest_training_checkpoint(self.out_dir)

@@ -1,4 +1,5 @@
-"""Job workers with real worker processes (small Python scripts that print JSON-lines progress)."""
+"""Job workers with real worker processes (small Python scripts that print job events, see
+:mod:`app.jobs.events`; ``test_job_events.py`` runs a real ``farm train``)."""
 
 from __future__ import annotations
 
@@ -16,20 +17,25 @@ from sqlalchemy import select
 from app.db.models import Checkpoint, Job, JobKind, JobStatus
 from app.db.session import Database
 from app.services.errors import ConflictError
-from app.services.jobs import JOB_ENV, JobManager, parse_progress, register_checkpoints
+from app.services.jobs import JOB_ENV, JobManager, register_checkpoints
 
 TRAINER = r"""
 import json, pathlib, sys, time
+from app.jobs.events import EventWriter
+events = EventWriter.from_env()
 out = pathlib.Path(sys.argv[1]); steps = int(sys.argv[2]); pause = float(sys.argv[3])
 for step in range(1, steps + 1):
-    print(json.dumps({"step": step, "total_steps": steps, "loss": 1.0 / step}), flush=True)
+    events.progress(step, steps, "train")
+    events.metric(step, {"loss": 1.0 / step})
+    print(json.dumps({"step": step, "total_steps": steps, "loss": 1.0 / step}), flush=True)  # log, not progress
     sys.stderr.write(f"\rtrain {step}/{steps}"); sys.stderr.flush()
     if step % 2 == 0:
         ck = out / f"checkpoint-{step:04d}"; ck.mkdir(parents=True, exist_ok=True)
         (ck / "model.safetensors").write_bytes(b"\0" * 8)
         (ck / "config.json").write_text(json.dumps({"step": step}))
-        print(json.dumps({"event": "checkpoint", "path": str(ck), "step": step}), flush=True)
+        events.checkpoint(step, ck)
     time.sleep(pause)
+events.result({"final_loss": 1.0 / steps, "steps": steps})
 print(json.dumps({"final_loss": 1.0 / steps, "steps": steps}), flush=True)
 """
 
@@ -44,13 +50,6 @@ def _job(db: Database, tmp_path: Path, argv: list[str], kind: str = JobKind.trai
 
 def _trainer(tmp_path: Path, steps: int, pause_s: float) -> list[str]:
     return [sys.executable, "-c", TRAINER, str(tmp_path / "out"), str(steps), str(pause_s)]
-
-
-def test_progress_parsing() -> None:
-    assert parse_progress({"progress": 0.25}) == 0.25
-    assert parse_progress({"progress": 40}) == 0.4  # percent
-    assert parse_progress({"step": 5, "total_steps": 20}) == 0.25
-    assert parse_progress({"loss": 0.1}) is None
 
 
 def test_a_job_runs_in_a_worker_process_and_streams_progress(database: Database, tmp_path: Path) -> None:
@@ -74,10 +73,14 @@ def test_a_job_runs_in_a_worker_process_and_streams_progress(database: Database,
         assert job.metrics["loss"] == pytest.approx(1 / 6)
         assert job.result == {"final_loss": pytest.approx(1 / 6), "steps": 6}
         assert "train 6/6" in job.log  # \r-terminated tqdm-style lines are log lines too
+        assert "farm-event/" not in job.log  # events are not log lines
         cks = list(s.scalars(select(Checkpoint).where(Checkpoint.job_id == job_id).order_by(Checkpoint.step)))
         assert [c.step for c in cks] == [2, 4, 6]
+        assert cks[0].metrics == {"loss": pytest.approx(1 / 2)}  # the metrics of the checkpoint's step
+    assert [h["step"] for h in live.history] == [1, 2, 3, 4, 5, 6]
     assert len([p for p in seen_progress if 0 < p < 1]) >= 2, seen_progress
-    assert (tmp_path / "out" / "job.log").read_text().count('"loss"') == 6
+    raw = (tmp_path / "out" / "job.log").read_text()  # the raw output, events included
+    assert raw.count('"type":"metric"') == 6 and raw.count('{"step"') == 6
 
 
 def test_workers_see_the_settings_without_the_server_environment_changing(
@@ -97,7 +100,10 @@ def test_workers_see_the_settings_without_the_server_environment_changing(
         "FARM_FEATS_DEVICE": "cpu",
     }
     mgr = JobManager(database, worker_env=settings.worker_env())
-    code = "import json, os; print(json.dumps({k: os.environ.get(k) for k in ('FARM_DATA_DIR', 'FARM_FEATS_DEVICE')}))"
+    code = (
+        "import os; from app.jobs.events import EventWriter; "
+        "EventWriter.from_env().result({k: os.environ.get(k) for k in ('FARM_DATA_DIR', 'FARM_FEATS_DEVICE')})"
+    )
     live = mgr.submit(_job(database, tmp_path, [sys.executable, "-c", code]))
     assert live.done.wait(30)
     with database.session() as s:
@@ -195,13 +201,30 @@ def test_an_unrelated_process_with_a_recycled_pid_is_left_alone(database: Databa
 
 def test_job_rows_are_json_serialisable(database: Database, tmp_path: Path) -> None:
     mgr = JobManager(database)
-    live = mgr.submit(_job(database, tmp_path, [sys.executable, "-c", 'print(\'{"progress": 0.5, "x": 1}\')']))
+    code = "from app.jobs.events import EventWriter; EventWriter.from_env().metric(3, {'x': 1, 'ok': True})"
+    live = mgr.submit(_job(database, tmp_path, [sys.executable, "-c", code]))
     assert live.done.wait(30)
     with database.session() as s:
         job = s.get(Job, live.job_id)
         assert job is not None
         json.dumps({"metrics": job.metrics, "result": job.result})
         assert job.metrics == {"x": 1.0}
+
+
+def test_json_lines_that_are_no_events_are_only_log(database: Database, tmp_path: Path) -> None:
+    """The spellings the manager used to scrape (progress keys, tqdm bars, a last JSON line) mean nothing now."""
+    mgr = JobManager(database)
+    code = (
+        "import json, sys; print(json.dumps({'progress': 0.5, 'step': 1, 'total_steps': 2, 'loss': 1.0})); "
+        "sys.stderr.write(' 50%|#####     | 1/2 [00:01<00:01]\\n'); print(json.dumps({'done': True}))"
+    )
+    live = mgr.submit(_job(database, tmp_path, [sys.executable, "-c", code]))
+    assert live.done.wait(30)
+    with database.session() as s:
+        job = s.get(Job, live.job_id)
+        assert job is not None and job.status == JobStatus.succeeded, job.error
+        assert job.metrics == {} and job.result == {} and job.progress == 1.0
+        assert '"progress": 0.5' in job.log and "1/2" in job.log
 
 
 def test_server_shutdown_ends_workers_and_marks_their_jobs_failed(database: Database, tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from app.cli.arguments import int_at_least, positive_float
 from app.cli.output import emit, progress
+from app.jobs.events import EventWriter
 from farm_core.datasets.build import BuildConfig, build_dataset
 from farm_core.datasets.lerobot_export import ExportConfig, export_lerobot, verify_with_lerobot
 from farm_core.datasets.schema import VARIANTS
@@ -71,7 +72,15 @@ def run_build(args: argparse.Namespace) -> int:
         include_incomplete=args.include_incomplete,
         overwrite=args.overwrite,
     )
-    result = build_dataset(args.variant, args.episodes, args.out, cfg, progress=progress)
+    events = EventWriter.from_env()
+    result = build_dataset(
+        args.variant,
+        args.episodes,
+        args.out,
+        cfg,
+        progress=progress,
+        on_episode=lambda done, total: events.progress(done, total, "dataset build"),
+    )
     emit(result.to_dict(), args.json)
     return 0
 

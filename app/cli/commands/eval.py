@@ -29,6 +29,7 @@ from typing import Any
 
 from app.cli.arguments import int_at_least, non_negative_float, positive_float, torch_device
 from app.cli.output import emit, progress
+from app.jobs.events import EventWriter
 from farm_core.errors import ConfigurationError
 from farm_core.eval.records import RolloutRecord
 from sim.evaluation import MODES, evaluate_checkpoint
@@ -96,12 +97,15 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(max(1, args.threads))
 
+    events = EventWriter.from_env()
+
     def show(rec: RolloutRecord) -> None:
         outcome = "success" if rec.success else f"failure ({rec.failure})"
         progress(
             f"rollout {rec.index + 1}/{args.rollouts} seed {rec.seed}: {outcome}, {rec.steps} steps, "
             f"{rec.duration_s:.1f} s sim in {rec.wall_s:.1f} s, peak {rec.peak_force_n:.2f} N"
         )
+        events.progress(min(rec.index + 1, args.rollouts), args.rollouts, f"rollout {rec.index + 1}: {outcome}")
 
     result = evaluate_checkpoint(
         args.checkpoint,

@@ -17,6 +17,7 @@ from typing import Any
 
 from app.cli.arguments import int_at_least, positive_float, torch_device
 from app.cli.output import emit
+from app.jobs.events import EventWriter
 from farm_core.datasets.schema import VARIANTS
 from farm_core.errors import ConfigurationError
 from farm_core.policy.config import PRESETS, policy_config_from_features, train_config_for_preset
@@ -169,7 +170,20 @@ def _train(args: argparse.Namespace) -> int:
             f"data-parallel: {ctx.world_size} processes at batch {tcfg.batch_size} "
             f"(global batch {ctx.world_size * tcfg.batch_size}) on {trainer.device.type}\n"
         )
-    result = trainer.run(progress=not args.no_progress)
+    events = EventWriter.from_env()
+    events.enabled = events.enabled and ctx.is_main
+    total = tcfg.steps
+
+    def on_metrics(record: dict[str, Any]) -> None:
+        step = int(record["step"])
+        events.progress(step, total, "train")
+        events.metric(step, record)
+
+    result = trainer.run(
+        progress=not args.no_progress,
+        on_metrics=on_metrics,
+        on_checkpoint=lambda step, path: events.checkpoint(step, path),
+    )
     if not ctx.is_main:
         return 0
     out = {"variant": args.variant, "preset": args.preset, "dataset": str(args.dataset), **result.to_dict()}
