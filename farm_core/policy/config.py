@@ -70,6 +70,9 @@ class PolicyConfig(_Frozen):
     do_mask_loss_for_padding: bool = False
     #: smallest range (raw units) a state or action component is normalised over (0: plain min-max)
     norm_min_range: float = 0.0
+    #: standard deviation (m) of Gaussian noise on the observed TCP position in training (0: none), so that
+    #: the policy cannot fit the demonstrations by continuing its own pose (farm_core.policy.train)
+    state_position_noise_m: float = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
@@ -98,8 +101,10 @@ class PolicyConfig(_Frozen):
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
         if self.diffusion_step_embed_dim % 2:
             raise ValueError("diffusion_step_embed_dim must be even")
-        if self.norm_min_range < 0:
-            raise ValueError("norm_min_range must be >= 0")
+        if self.norm_min_range < 0 or self.state_position_noise_m < 0:
+            raise ValueError("norm_min_range and state_position_noise_m must be >= 0")
+        if self.state_position_noise_m > 0 and not {"x", "y", "z"} <= set(self.state_names):
+            raise ValueError("state_position_noise_m needs x, y and z among the state_names")
         return self
 
     @property

@@ -180,3 +180,25 @@ def test_farm_train_sets_policy_fields_and_holds_episodes_out(
     argv_bad = ["train", "--variant", "force-aware", "--dataset", str(ds_path), "--out", str(bad)]
     assert main([*argv_bad, "--set", "no_such_field=1"]) == 2
     assert "no_such_field" in capsys.readouterr().err and not bad.exists()
+
+
+def test_position_noise_moves_only_the_observed_tcp_position(tmp_path: Path) -> None:
+    from farm_core.policy.train import add_position_noise, draw_step, step_generator
+
+    path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=1, steps=20)
+    ds = WindowDataset(path, 2, 32)
+    pcfg = policy_config_from_features("farm", ds.features, "cpu", state_position_noise_m=0.005)
+    draws = draw_step(pcfg, step_generator(0, 3), 4, slice(0, 4), None)
+    assert draws.state_noise is not None and draws.state_noise.shape == (4, 2, 3)
+    assert 0.001 < float(draws.state_noise.std()) < 0.02
+    state = ds.get_batch([0, 1, 2, 3])[STATE]
+    noisy = add_position_noise(pcfg, state, draws.state_noise)
+    moved = [i for i in range(state.shape[-1]) if not torch.equal(noisy[..., i], state[..., i])]
+    assert [pcfg.state_names[i] for i in moved] == ["x", "y", "z"]
+    # without the option nothing is drawn, and the step's other draws are unchanged
+    plain = draw_step(
+        policy_config_from_features("farm", ds.features, "cpu"), step_generator(0, 3), 4, slice(0, 4), None
+    )
+    assert plain.state_noise is None and torch.equal(plain.noise, draws.noise)
+    with pytest.raises(ConfigurationError, match="state_position_noise_m"):
+        policy_config_from_features("farm", ds.features, "cpu", state_position_noise_m=-0.1)
