@@ -227,7 +227,11 @@ def results_table(profile: ExperimentProfile, rows: Sequence[Mapping[str, Any]],
         f"policy preset `{profile.train_preset}`, rollouts on the {profile.eval_mode} path. Numbers, failure kinds "
         f"and the machine: [`{rel.as_posix()}/results.json`]({rel.as_posix()}/results.json); plots: "
         f"[success rates]({rel.as_posix()}/plots/success_rates.png)"
-        + (f", [screw force ECDFs]({rel.as_posix()}/plots/screw_force_ecdf.png)." if "screw" in profile.tasks else "."),
+        + (
+            f", [screw force ECDFs]({rel.as_posix()}/plots/screw_force_ecdf.png)."
+            if (root / "plots" / "screw_force_ecdf.png").is_file()
+            else "."
+        ),
     ]
     return "\n".join(lines)
 

@@ -72,7 +72,8 @@ def _publisher(args: argparse.Namespace, profile: Any) -> tuple[Any, Callable[[s
 
     if args.readme is not None and not args.readme.is_file():
         raise ConfigurationError(f"--readme {args.readme}: no such file")
-    store = ResultsStore(args.results, profile, " ".join(["farm", *sys.argv[1:]]))
+    # the folder holds the whole profile's table, whichever subset (--tasks, --variants) this run does
+    store = ResultsStore(args.results, get_profile(profile.name), " ".join(["farm", *sys.argv[1:]]))
     return store, publishing_hook(store, Path(args.out), args.readme, progress, ship=args.ship)
 
 
