@@ -136,6 +136,8 @@ class StepDraws:
     noise: Tensor
     timesteps: Tensor
     crops: dict[str, tuple[Tensor, Tensor]]
+    #: Gaussian noise (m) for the TCP position of every observation step ``(b, n_obs, 3)``, or None
+    state_noise: Tensor | None = None
 
 
 def draw_step(
@@ -162,7 +164,23 @@ def draw_step(
             top = torch.randint(0, h - ch + 1, (global_batch, config.n_obs_steps), generator=generator)
             left = torch.randint(0, w - cw + 1, (global_batch, config.n_obs_steps), generator=generator)
             crops[name] = (top[rows], left[rows])
-    return StepDraws(noise, timesteps, crops)
+    state_noise: Tensor | None = None
+    if config.state_position_noise_m > 0:
+        state_noise = torch.randn((global_batch, config.n_obs_steps, 3), generator=generator)[rows]
+        state_noise = state_noise * config.state_position_noise_m
+    return StepDraws(noise, timesteps, crops, state_noise)
+
+
+def add_position_noise(config: PolicyConfig, state: Tensor, noise: Tensor) -> Tensor:
+    """``state (b, n_obs, D)`` with ``noise (b, n_obs, 3)`` (m) added to its x, y, z components.
+
+    The action at a step is the next step's pose, so a policy can fit demonstrations by continuing the
+    pose and velocity in its state and barely look at the images (the copycat problem of behaviour cloning
+    from proprioceptive history); noise on the observed position makes that shortcut unreliable."""
+    idx = [config.state_names.index(n) for n in ("x", "y", "z")]
+    out = state.clone()
+    out[..., idx] = out[..., idx] + noise.to(state.dtype)
+    return out
 
 
 def crop_images(batch: Mapping[str, Tensor], draws: StepDraws, size: tuple[int, int]) -> dict[str, Tensor]:
@@ -397,6 +415,8 @@ class Trainer:
             self.pcfg, gen, local * self.dist.world_size, self.dist.rows(local), hw, self.tcfg.noise_draws
         )
         cropped = crop_images(batch, draws, self.pcfg.crop_shape) if draws.crops else dict(batch)
+        if draws.state_noise is not None:
+            cropped[STATE] = add_position_noise(self.pcfg, cropped[STATE], draws.state_noise.to(self.device))
         return cropped, draws.noise.to(self.device), draws.timesteps.to(self.device)
 
     def train_step(self, batch: Mapping[str, torch.Tensor]) -> tuple[float, float]:
