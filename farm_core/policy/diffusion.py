@@ -110,6 +110,26 @@ class DiffusionPolicy(nn.Module):
         ``batch``: images ``(B, n_obs, C, H, W)`` in [0, 1], ``observation.state (B, n_obs, D)``,
         ``action (B, horizon, A)`` and optionally ``action_is_pad (B, horizon)``.
         """
+        nb, global_cond = self._conditioned(batch)
+        trajectory = nb[ACTION]
+        noise = torch.randn(trajectory.shape, generator=generator, device=trajectory.device)
+        timesteps = torch.randint(
+            0, self.config.num_train_timesteps, (trajectory.shape[0],), generator=generator, device=trajectory.device
+        ).long()
+        return self._denoising_loss(batch, nb, global_cond, noise, timesteps)
+
+    def loss_with_draws(self, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
+        """:meth:`compute_loss` with the noise and timesteps given instead of drawn (equal to it when they
+        are what it would draw).
+
+        ``noise`` may hold K draws per row (``(B * K, horizon, A)``, row i's at ``i * K ..``, with
+        ``timesteps (B * K,)``): the observation features are computed once per row and denoising is
+        trained on all K, which multiplies the denoising signal per (costly) image encoding."""
+        nb, global_cond = self._conditioned(batch)
+        return self._denoising_loss(batch, nb, global_cond, noise, timesteps)
+
+    def _conditioned(self, batch: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
+        """The normalised batch and its global conditioning, after checking the batch's horizons."""
         cfg = self.config
         if batch[ACTION].shape[1] != cfg.horizon or batch[STATE].shape[1] != cfg.n_obs_steps:
             raise DataError(
@@ -117,18 +137,32 @@ class DiffusionPolicy(nn.Module):
                 f"the policy needs {cfg.horizon} and {cfg.n_obs_steps}: build the WindowDataset with those"
             )
         nb = self.normalize_batch(batch)
-        global_cond = self.global_conditioning(nb)
+        return nb, self.global_conditioning(nb)
+
+    def _denoising_loss(
+        self,
+        batch: Mapping[str, Tensor],
+        nb: Mapping[str, Tensor],
+        global_cond: Tensor,
+        noise: Tensor,
+        timesteps: Tensor,
+    ) -> Tensor:
+        """The loss of denoising ``nb``'s action trajectory from ``noise`` at ``timesteps`` (K draws per row
+        when ``noise`` has K times the rows, see :meth:`loss_with_draws`)."""
+        cfg = self.config
         trajectory = nb[ACTION]
-        noise = torch.randn(trajectory.shape, generator=generator, device=trajectory.device)
-        timesteps = torch.randint(
-            0, cfg.num_train_timesteps, (trajectory.shape[0],), generator=generator, device=trajectory.device
-        ).long()
+        k = noise.shape[0] // trajectory.shape[0]
+        if k * trajectory.shape[0] != noise.shape[0]:
+            raise DataError(f"{noise.shape[0]} noise draws do not divide among {trajectory.shape[0]} rows")
+        if k > 1:
+            global_cond = global_cond.repeat_interleave(k, dim=0)
+            trajectory = trajectory.repeat_interleave(k, dim=0)
         noisy = self.noise_scheduler.add_noise(trajectory, noise, timesteps)  # type: ignore[arg-type]
         pred = self.unet(noisy, timesteps, global_cond)
         target = noise if cfg.prediction_type == "epsilon" else trajectory
         loss = torch.nn.functional.mse_loss(pred.float(), target, reduction="none")
         if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
-            loss = loss * (~batch["action_is_pad"]).unsqueeze(-1)
+            loss = loss * (~batch["action_is_pad"]).repeat_interleave(k, dim=0).unsqueeze(-1)
         return loss.mean()
 
     # --------------------------------------------------------------- inference

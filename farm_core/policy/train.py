@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from farm_core.atomic_files import write_text_atomic
 from farm_core.datasets.schema import ACTION, STATE
-from farm_core.errors import ConfigurationError, DataError
+from farm_core.errors import ConfigurationError
 from farm_core.policy.checkpoint import (
     latest_training_checkpoint,
     load_training_state,
@@ -203,37 +203,6 @@ def crop_images(batch: Mapping[str, Tensor], draws: StepDraws, size: tuple[int, 
     return out
 
 
-def diffusion_loss(policy: DiffusionPolicy, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
-    """:meth:`DiffusionPolicy.compute_loss` with the noise and timesteps given instead of drawn: equal to
-    it when they are what it would draw (a test holds the two together).
-
-    ``noise`` may hold K draws per row (``(B * K, horizon, A)``, row i's at ``i * K ..``, see
-    :func:`draw_step`): the observation features are computed once per row and denoising is trained on
-    all K, which multiplies the denoising signal per (costly) image encoding."""
-    cfg = policy.config
-    if batch[ACTION].shape[1] != cfg.horizon or batch[STATE].shape[1] != cfg.n_obs_steps:
-        raise DataError(
-            f"batch has action horizon {batch[ACTION].shape[1]} and {batch[STATE].shape[1]} observation steps; "
-            f"the policy needs {cfg.horizon} and {cfg.n_obs_steps}: build the WindowDataset with those"
-        )
-    nb = policy.normalize_batch(batch)
-    global_cond = policy.global_conditioning(nb)
-    trajectory = nb[ACTION]
-    k = noise.shape[0] // trajectory.shape[0]
-    if k * trajectory.shape[0] != noise.shape[0]:
-        raise DataError(f"{noise.shape[0]} noise draws do not divide among {trajectory.shape[0]} rows")
-    if k > 1:
-        global_cond = global_cond.repeat_interleave(k, dim=0)
-        trajectory = trajectory.repeat_interleave(k, dim=0)
-    noisy = policy.noise_scheduler.add_noise(trajectory, noise, timesteps)  # type: ignore[arg-type]
-    pred = policy.unet(noisy, timesteps, global_cond)
-    target = noise if cfg.prediction_type == "epsilon" else trajectory
-    loss = torch.nn.functional.mse_loss(pred.float(), target, reduction="none")
-    if cfg.do_mask_loss_for_padding and "action_is_pad" in batch:
-        loss = loss * (~batch["action_is_pad"]).repeat_interleave(k, dim=0).unsqueeze(-1)
-    return loss.mean()
-
-
 class _LossModule(nn.Module):
     """The policy's training loss as a module's forward, so that DistributedDataParallel can wrap it."""
 
@@ -242,7 +211,7 @@ class _LossModule(nn.Module):
         self.policy = policy
 
     def forward(self, batch: Mapping[str, Tensor], noise: Tensor, timesteps: Tensor) -> Tensor:
-        return diffusion_loss(self.policy, batch, noise, timesteps)
+        return self.policy.loss_with_draws(batch, noise, timesteps)
 
 
 def archive_previous_run(out_dir: Path) -> Path | None:

@@ -123,7 +123,7 @@ def test_a_gathered_batch_equals_the_collated_items(tmp_path: Path) -> None:
 
 
 def test_k_noise_draws_per_window_equal_the_loss_of_the_window_repeated_k_times(tmp_path: Path) -> None:
-    from farm_core.policy.train import diffusion_loss, draw_step, step_generator
+    from farm_core.policy.train import draw_step, step_generator
 
     path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
     ds = WindowDataset(path, 2, 32)
@@ -132,9 +132,9 @@ def test_k_noise_draws_per_window_equal_the_loss_of_the_window_repeated_k_times(
     batch = ds.get_batch([0, 7, 30])
     draws = draw_step(pcfg, step_generator(0, 5), 3, slice(0, 3), None, noise_draws=4)
     assert draws.noise.shape == (12, 32, pcfg.action_dim) and draws.timesteps.shape == (12,)
-    once = diffusion_loss(policy, batch, draws.noise, draws.timesteps)
+    once = policy.loss_with_draws(batch, draws.noise, draws.timesteps)
     repeated = {k: v.repeat_interleave(4, dim=0) for k, v in batch.items()}
-    assert torch.allclose(once, diffusion_loss(policy, repeated, draws.noise, draws.timesteps), atol=1e-6)
+    assert torch.allclose(once, policy.loss_with_draws(repeated, draws.noise, draws.timesteps), atol=1e-6)
     # one draw per window is the plain step's randomness
     single = draw_step(pcfg, step_generator(0, 5), 3, slice(0, 3), None)
     assert single.noise.shape == (3, 32, pcfg.action_dim)

@@ -21,7 +21,7 @@ from farm_core.policy.config import policy_config_from_features
 from farm_core.policy.data import write_synthetic_dataset
 from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.distributed import SINGLE, DistributedContext, ShardedBatchSampler, context_from_env
-from farm_core.policy.train import crop_images, diffusion_loss, draw_step, step_generator
+from farm_core.policy.train import crop_images, draw_step, step_generator
 
 REPO = Path(__file__).resolve().parents[2]
 TINY: dict[str, Any] = {
@@ -97,7 +97,7 @@ def test_step_draws_of_a_shard_are_its_rows_of_the_global_draws() -> None:
 def test_the_trainers_loss_is_compute_loss_with_the_same_draws() -> None:
     """The trainer draws noise and timesteps itself (so that shards get their rows of the global draws);
     with the draws compute_loss makes, its loss is compute_loss's. If this fails, compute_loss changed:
-    change :func:`farm_core.policy.train.diffusion_loss` with it."""
+    change :meth:`DiffusionPolicy.loss_with_draws` with it."""
     cases: list[dict[str, Any]] = [{}, {"prediction_type": "sample", "do_mask_loss_for_padding": True}]
     for overrides in cases:
         policy = _policy(**overrides).eval()  # centre crop: no randomness inside the policy
@@ -105,7 +105,7 @@ def test_the_trainers_loss_is_compute_loss_with_the_same_draws() -> None:
         batch["action_is_pad"] = torch.arange(policy.config.horizon).expand(3, -1) > 20
         draws = draw_step(policy.config, torch.Generator().manual_seed(1), 3, slice(0, 3), None)
         with torch.no_grad():
-            ours = diffusion_loss(policy, batch, draws.noise, draws.timesteps)
+            ours = policy.loss_with_draws(batch, draws.noise, draws.timesteps)
             theirs = policy.compute_loss(batch, generator=torch.Generator().manual_seed(1))
         torch.testing.assert_close(ours, theirs, rtol=0, atol=0)
 
@@ -126,7 +126,7 @@ def test_pre_cropped_images_leave_no_randomness_in_the_policy() -> None:
     for seed in (1, 2):
         torch.manual_seed(seed)  # the global RNG the encoder's own random crop would use
         with torch.no_grad():
-            losses.append(diffusion_loss(policy, cropped, draws.noise, draws.timesteps))
+            losses.append(policy.loss_with_draws(cropped, draws.noise, draws.timesteps))
     assert torch.equal(losses[0], losses[1])
 
 
