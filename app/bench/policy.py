@@ -198,9 +198,10 @@ def _measure_chunks(
 ) -> dict[str, Any]:
     from farm_core.policy.diffusion import DiffusionPolicy
     from farm_core.policy.fast import FastSampler
+    from farm_core.policy.relative import policy_stats
 
     torch.manual_seed(0)
-    policy = DiffusionPolicy(pcfg, ds.stats).to(device).eval()
+    policy = DiffusionPolicy(pcfg, policy_stats(pcfg, ds)).to(device).eval()
     res: dict[str, Any] = {
         "device": torch.cuda.get_device_name(0) if device.type == "cuda" else "cpu",
         "params": policy.num_parameters(),

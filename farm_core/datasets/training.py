@@ -29,7 +29,7 @@ import numpy.typing as npt
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
-from farm_core.datasets.schema import ACTION, FeatureSpec, Stats
+from farm_core.datasets.schema import ACTION, STATE, FeatureSpec, Stats
 from farm_core.datasets.store import Dataset, open_dataset
 from farm_core.errors import ConfigurationError
 
@@ -167,6 +167,20 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         out[ACTION] = torch.from_numpy(self._gather(ACTION, act_idx).astype(np.float32, copy=False))
         out["action_is_pad"] = torch.from_numpy((act_raw < start) | (act_raw >= end))
         return out
+
+    def vector_windows(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """``(state (N, obs_horizon, D), action (N, action_horizon, A))`` of every window, as ``get_batch``
+        serves them but without the images (for statistics over the training windows)."""
+        idx = np.arange(len(self), dtype=np.int64)
+        if self._index is not None:
+            idx = self._index[idx]
+        ep = self._ep_of_step[idx]
+        start, end = self._starts[ep][:, None], self._ends[ep][:, None]
+        obs_idx = np.clip(idx[:, None] + np.arange(-(self.obs_horizon - 1), 1, dtype=np.int64), start, end - 1)
+        act_raw = idx[:, None] + self.action_offset + np.arange(self.action_horizon, dtype=np.int64)
+        act_idx = np.clip(act_raw, start, end - 1)
+        state = self._gather(STATE, obs_idx).astype(np.float32, copy=False)
+        return state, self._gather(ACTION, act_idx).astype(np.float32, copy=False)
 
     def _gather(self, name: str, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
         """``array[idx]`` for an index array of any shape (in memory: one fancy index; on disk: per row)."""

@@ -73,6 +73,9 @@ class PolicyConfig(_Frozen):
     #: standard deviation (m) of Gaussian noise on the observed TCP position in training (0: none), so that
     #: the policy cannot fit the demonstrations by continuing its own pose (farm_core.policy.train)
     state_position_noise_m: float = 0.0
+    #: denoise the action's x, y, z as offsets from the current TCP position (UMI's relative trajectory,
+    #: farm_core.policy.relative); inputs and outputs stay absolute
+    relative_position_actions: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
@@ -105,6 +108,10 @@ class PolicyConfig(_Frozen):
             raise ValueError("norm_min_range and state_position_noise_m must be >= 0")
         if self.state_position_noise_m > 0 and not {"x", "y", "z"} <= set(self.state_names):
             raise ValueError("state_position_noise_m needs x, y and z among the state_names")
+        if self.relative_position_actions and not (
+            {"x", "y", "z"} <= set(self.state_names) and {"x", "y", "z"} <= set(self.action_names)
+        ):
+            raise ValueError("relative_position_actions needs x, y and z among the state and action names")
         return self
 
     @property
@@ -185,13 +192,14 @@ POLICY_PRESETS: dict[Preset, dict[str, Any]] = {
         "diffusion_step_embed_dim": 64,
         "prediction_type": "sample",
         "norm_min_range": 0.02,
+        "relative_position_actions": True,
     },
 }
 TRAIN_PRESETS: dict[Preset, dict[str, Any]] = {
     "paper": {},
     "smoke": {"steps": 300, "batch_size": 16, "warmup_steps": 20, "save_every": 100, "log_every": 10, "lr": 1e-3},
     "cpu": {
-        "steps": 7000,
+        "steps": 4000,
         "batch_size": 32,
         "warmup_steps": 300,
         "save_every": 1000,

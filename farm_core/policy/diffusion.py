@@ -23,6 +23,7 @@ from farm_core.datasets.schema import ACTION, STATE, Stats
 from farm_core.errors import DataError
 from farm_core.policy.config import PolicyConfig
 from farm_core.policy.normalize import Normalizer
+from farm_core.policy.relative import RELATIVE_ACTION, RelativeActions
 from farm_core.policy.unet import ConditionalUnet1d
 from farm_core.policy.vision import RgbEncoder
 
@@ -56,7 +57,17 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.stats = dict(stats)
-        self.normalizer = Normalizer(stats, config.image_features, (STATE, ACTION), config.norm_min_range)
+        #: the action's x, y, z relative to the current position (None: absolute, the dataset's own)
+        self.relative = (
+            RelativeActions(config.state_names, config.action_names) if config.relative_position_actions else None
+        )
+        if self.relative is not None and RELATIVE_ACTION not in self.stats:
+            raise DataError(
+                f"a policy with relative_position_actions needs '{RELATIVE_ACTION}' statistics "
+                "(farm_core.policy.relative.relative_action_stats of the training windows)"
+            )
+        self._action_key = RELATIVE_ACTION if self.relative is not None else ACTION
+        self.normalizer = Normalizer(stats, config.image_features, (STATE, self._action_key), config.norm_min_range)
         self.rgb_encoders = nn.ModuleList([RgbEncoder(config) for _ in config.image_features])
         self.unet = ConditionalUnet1d(config)
         self.noise_scheduler = make_scheduler(config, "DDPM")
@@ -83,7 +94,10 @@ class DiffusionPolicy(nn.Module):
         for name in (*self.config.image_features, STATE):
             out[name] = self.normalizer.normalize(name, batch[name])
         if ACTION in batch:
-            out[ACTION] = self.normalizer.normalize(ACTION, batch[ACTION])
+            action = batch[ACTION]
+            if self.relative is not None:
+                action = self.relative.to_relative(action, batch[STATE])
+            out[ACTION] = self.normalizer.normalize(self._action_key, action)
         return out
 
     def image_features(self, batch_norm: Mapping[str, Tensor]) -> Tensor:
@@ -196,7 +210,10 @@ class DiffusionPolicy(nn.Module):
             actions_norm = self.conditional_sample(self.global_conditioning(nb), noise=noise, generator=generator)
         start = cfg.n_obs_steps - 1
         executed = actions_norm[:, start : start + cfg.n_action_steps]
-        return self.normalizer.unnormalize(ACTION, executed.float())
+        actions = self.normalizer.unnormalize(self._action_key, executed.float())
+        if self.relative is not None:
+            actions = self.relative.to_absolute(actions, batch[STATE].to(actions.device))
+        return actions
 
     def observation_batch(self, obs: ObservationWindow) -> dict[str, Tensor]:
         """One observation window as a raw batch of 1 on the policy's device (see :meth:`predict_chunk`)."""

@@ -59,6 +59,7 @@ from farm_core.policy.distributed import (
     wrap_data_parallel,
 )
 from farm_core.policy.ema import EMA
+from farm_core.policy.relative import policy_stats
 from farm_core.policy.validation import chunk_error
 from farm_core.previous_runs import PREVIOUS_RUNS_DIR, archive_outputs
 
@@ -264,7 +265,7 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.dataset_path = dataset_path
         torch.manual_seed(train_config.seed)  # the same initial weights in every process
-        self.policy = DiffusionPolicy(policy_config, dataset.stats).to(self.device)
+        self.policy = DiffusionPolicy(policy_config, policy_stats(policy_config, dataset)).to(self.device)
         for enc in self.policy.rgb_encoders:
             enc.use_channels_last()  # type: ignore[operator]
         self.policy.train()

@@ -18,6 +18,7 @@ from farm_core.policy.config import PRESETS, policy_config_from_features, train_
 from farm_core.policy.data import write_synthetic_dataset
 from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.normalize import Normalizer, widened_range
+from farm_core.policy.relative import policy_stats
 from farm_core.policy.train import Trainer
 from farm_core.policy.validation import chunk_error, evenly_spaced
 
@@ -128,7 +129,7 @@ def test_k_noise_draws_per_window_equal_the_loss_of_the_window_repeated_k_times(
     path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
     ds = WindowDataset(path, 2, 32)
     pcfg = policy_config_from_features("farm", ds.features, "cpu", tiny_channels=(8, 16), down_dims=(16, 32, 64))
-    policy = DiffusionPolicy(pcfg, ds.stats).eval()
+    policy = DiffusionPolicy(pcfg, policy_stats(pcfg, ds)).eval()
     batch = ds.get_batch([0, 7, 30])
     draws = draw_step(pcfg, step_generator(0, 5), 3, slice(0, 3), None, noise_draws=4)
     assert draws.noise.shape == (12, 32, pcfg.action_dim) and draws.timesteps.shape == (12,)

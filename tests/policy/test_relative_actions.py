@@ -1,0 +1,106 @@
+"""Relative action chunks: offsets from the current TCP position inside the policy, absolute outside."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from farm_core.datasets.schema import ACTION, STATE, variant_schema
+from farm_core.datasets.training import WindowDataset
+from farm_core.errors import ConfigurationError, DataError
+from farm_core.policy.checkpoint import load_policy
+from farm_core.policy.config import policy_config_from_features, train_config_for_preset
+from farm_core.policy.data import write_synthetic_dataset
+from farm_core.policy.diffusion import DiffusionPolicy
+from farm_core.policy.relative import RELATIVE_ACTION, RelativeActions, policy_stats, relative_action_stats
+from farm_core.policy.train import Trainer
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _small(ds: WindowDataset, **kw: object) -> object:
+    return policy_config_from_features(
+        "farm",
+        ds.features,
+        "cpu",
+        tiny_channels=(8, 16),
+        down_dims=(16, 32, 64),
+        num_inference_steps=2,
+        relative_position_actions=True,
+        **kw,
+    )
+
+
+def test_offsets_are_taken_from_the_last_observed_position_and_undone_exactly() -> None:
+    names = variant_schema("farm").features
+    rel = RelativeActions(names[STATE].names, names[ACTION].names)
+    state = torch.rand(3, 2, len(names[STATE].names), dtype=torch.float64)
+    action = torch.rand(3, 32, len(names[ACTION].names), dtype=torch.float64)
+    offsets = rel.to_relative(action, state)
+    xyz_a = [list(names[ACTION].names).index(n) for n in "xyz"]
+    xyz_s = [list(names[STATE].names).index(n) for n in "xyz"]
+    assert torch.allclose(offsets[..., xyz_a], action[..., xyz_a] - state[:, -1:, xyz_s])
+    others = [i for i in range(action.shape[-1]) if i not in xyz_a]
+    assert torch.equal(offsets[..., others], action[..., others])  # width, force, rotation untouched
+    assert torch.allclose(rel.to_absolute(offsets, state), action)
+    with pytest.raises(ConfigurationError, match="x, y, z"):
+        RelativeActions(("width",), names[ACTION].names)
+
+
+def test_the_statistics_cover_every_windows_offsets(tmp_path: Path) -> None:
+    path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=3, steps=20)
+    ds = WindowDataset(path, 2, 32, episodes=[0, 2])
+    names = ds.features
+    stats = relative_action_stats(ds, names[STATE].names, names[ACTION].names)
+    batch = ds.get_batch(list(range(len(ds))))
+    rel = RelativeActions(names[STATE].names, names[ACTION].names).to_relative(batch[ACTION], batch[STATE])
+    flat = rel.reshape(-1, rel.shape[-1]).double().numpy()
+    assert np.allclose(stats.min, flat.min(axis=0), atol=1e-6) and np.allclose(stats.max, flat.max(axis=0), atol=1e-6)
+
+    # a source without vector access gives the same statistics item by item
+    class Items:
+        def __len__(self) -> int:
+            return len(ds)
+
+        def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+            return ds[i]
+
+    slow = relative_action_stats(Items(), names[STATE].names, names[ACTION].names)
+    assert np.allclose(slow.max, stats.max, atol=1e-6) and np.allclose(slow.mean, stats.mean, atol=1e-6)
+    # offsets span far less than the absolute positions (a chunk moves centimetres, the workspace more)
+    x = list(names[ACTION].names).index("x")
+    assert stats.max[x] - stats.min[x] < ds.stats[ACTION].max[x] - ds.stats[ACTION].min[x] + 1e-9
+
+
+def test_a_relative_policy_trains_saves_loads_and_predicts_absolute_targets(tmp_path: Path) -> None:
+    path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
+    ds = WindowDataset(path, 2, 32)
+    pcfg = _small(ds)
+    with pytest.raises(DataError, match=RELATIVE_ACTION):
+        DiffusionPolicy(pcfg, ds.stats)  # type: ignore[arg-type]
+    tcfg = train_config_for_preset("cpu", steps=3, batch_size=4, save_every=3, warmup_steps=1, val_episodes=0)
+    result = Trainer(pcfg, tcfg, ds, tmp_path / "out", device="cpu").run(progress=False)  # type: ignore[arg-type]
+    assert result.step == 3
+    policy = load_policy(tmp_path / "out")
+    assert policy.config.relative_position_actions and RELATIVE_ACTION in policy.stats
+    assert policy.stats[RELATIVE_ACTION] == policy_stats(pcfg, ds)[RELATIVE_ACTION]  # type: ignore[arg-type]
+    item = ds[5]
+    obs = {n: item[n] for n in (*policy.config.image_features, STATE)}
+    chunk = policy.predict_chunk(obs, generator=torch.Generator().manual_seed(0))
+    names = list(policy.config.action_names)
+    current = item[STATE][-1, [list(policy.config.state_names).index(n) for n in "xyz"]].numpy()
+    lo = np.array(policy.stats[RELATIVE_ACTION].min)[[names.index(n) for n in "xyz"]]
+    hi = np.array(policy.stats[RELATIVE_ACTION].max)[[names.index(n) for n in "xyz"]]
+    # every target lies within the offsets seen in training around the current position: absolute again
+    xyz = chunk[:, [names.index(n) for n in "xyz"]]
+    assert np.all(xyz >= current + lo - 1e-4) and np.all(xyz <= current + hi + 1e-4)
