@@ -62,15 +62,30 @@ def rig_config(spec: str) -> RigConfig:
     return cfg
 
 
-def build_lab(settings: Settings, adapters: RuntimeAdapters | None = None, migrate: bool = True) -> Lab:
-    """The lab service for ``settings`` (database migrated to head unless ``migrate`` is False)."""
+def build_lab(
+    settings: Settings,
+    adapters: RuntimeAdapters | None = None,
+    migrate: bool = True,
+    progress: Callable[[str], None] = log.info,
+) -> Lab:
+    """The lab service for ``settings`` (database migrated to head unless ``migrate`` is False).
+
+    For an emulated rig (a rig file with ``[emulators]``) the emulators start here, ``progress`` saying
+    what happens, and the lab stops them at shutdown (:meth:`Lab.stop_emulators`).
+    """
     url = settings.resolved_database_url()
     if migrate:
         upgrade_database(url)
     db = Database(url)
+    emulators = None
+    if rig_config(settings.rig).emulators is not None:
+        from app.services.emulated_rig import start_emulated_hardware
+
+        emulators = start_emulated_hardware(rig_config(settings.rig), settings.resolved_data_dir(), progress)
 
     def rig_factory() -> Rig:
-        return build_rig(rig_config(settings.rig))
+        # the emulated rig's devices point at the emulators started above; other rig files are read anew
+        return build_rig(emulators.rig_config() if emulators is not None else rig_config(settings.rig))
 
     runtime = RigRuntime(rig_factory, adapters)
     jobs = JobManager(
@@ -79,7 +94,7 @@ def build_lab(settings: Settings, adapters: RuntimeAdapters | None = None, migra
         cancel_grace_s=settings.job_cancel_grace_s,
         worker_env=settings.worker_env(),
     )
-    return Lab(settings, db, runtime, jobs)
+    return Lab(settings, db, runtime, jobs, emulators=emulators)
 
 
 def create_app(

@@ -1,4 +1,5 @@
-"""Shared test fixtures: paths to the shared GelSight fixtures, the databases, and an artifacts folder."""
+"""Shared test fixtures: paths to the shared GelSight fixtures, the databases, an artifacts folder, and the
+recorded episode the emulated rig plays."""
 
 from __future__ import annotations
 
@@ -29,3 +30,11 @@ def artifacts_dir() -> Path:
     """Where tests keep screenshots, plots and videos for a person to look at."""
     ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS_DIR
+
+
+@pytest.fixture(scope="session")
+def emulated_source_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short recorded episode (simulated, 2 s) for the emulated rig's sensors to play."""
+    from tests.emulated_rig import record_source_episode
+
+    return record_source_episode(tmp_path_factory.mktemp("emulated-source"))

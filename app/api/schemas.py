@@ -63,6 +63,9 @@ class DeviceStatus(BaseModel):
 class RigStatus(BaseModel):
     state: Literal["unavailable", "idle", "recording", "rollout", "estopped"]
     rig_name: str | None
+    kind: Literal["sim", "hardware"] | None = Field(
+        description="sim: the simulated rig; hardware: real drivers, on devices or on their emulators"
+    )
     is_sim: bool
     message: str | None
     devices: dict[str, DeviceStatus]

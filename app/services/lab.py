@@ -31,6 +31,7 @@ from app.services.jobs import JobManager
 from app.services.rig_runtime import RigRuntime
 from app.services.runs import RunService
 from app.services.sessions import SessionService
+from farm_core.rig.emulated import EmulatedHardware
 from sim.tasks.registry import TASKS
 
 
@@ -38,9 +39,17 @@ class Lab:
     """See the module docstring."""
 
     def __init__(
-        self, settings: Settings, db: Database, runtime: RigRuntime, job_manager: JobManager, python: str | None = None
+        self,
+        settings: Settings,
+        db: Database,
+        runtime: RigRuntime,
+        job_manager: JobManager,
+        python: str | None = None,
+        emulators: EmulatedHardware | None = None,
     ) -> None:
         self.settings = settings
+        #: the running emulators of an emulated rig (None for the simulated or a real rig); stopped at shutdown
+        self.emulators = emulators
         self.db = db
         self.runtime = runtime
         self.job_manager = job_manager
@@ -86,3 +95,9 @@ class Lab:
     def shutdown(self) -> None:
         self.job_manager.shutdown()
         self.runtime.close()
+        self.stop_emulators()
+
+    def stop_emulators(self) -> None:
+        """Stop the emulated rig's emulators, after the rig's drivers let go of them (idempotent)."""
+        if self.emulators is not None:
+            self.emulators.stop()

@@ -72,6 +72,7 @@ class RuntimeSnapshot:
 
     state: RuntimeState
     rig_name: str | None
+    kind: str | None
     is_sim: bool
     message: str | None
     devices: dict[str, dict[str, Any]]
@@ -229,6 +230,7 @@ class RigRuntime:
             return RuntimeSnapshot(
                 state=self._state,
                 rig_name=rig.name if rig is not None else None,
+                kind=("sim" if rig.is_sim else "hardware") if rig is not None else None,
                 is_sim=bool(rig.is_sim) if rig is not None else False,
                 message=self._message,
                 devices=devices,

@@ -14,7 +14,9 @@ Example (hardware)::
     port = "/dev/ttyUSB0"
 
 ``kind = "sim"`` builds the whole simulated rig from ``[sim]`` settings instead; ``sim`` (no file) is the
-built-in simulated rig. Unknown or invalid fields raise :class:`ConfigurationError` naming the field.
+built-in simulated rig. A hardware rig with an ``[emulators]`` table runs its real drivers against
+emulators (:mod:`farm_core.rig.emulator_settings`); ``emulated`` names the repository's
+``rigs/emulated.toml``. Unknown or invalid fields raise :class:`ConfigurationError` naming the field.
 """
 
 from __future__ import annotations
@@ -28,6 +30,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from farm_core.errors import ConfigurationError
 
 DEVICE_KINDS = ("camera", "tactile", "pose", "gripper", "arm")
+
+#: the repository's rig files
+RIGS_DIR = Path(__file__).resolve().parents[2] / "rigs"
+#: rig names that stand for a rig file of the repository
+BUILTIN_RIG_FILES = {"emulated": RIGS_DIR / "emulated.toml"}
 
 
 class DeviceConfig(BaseModel):
@@ -54,6 +61,7 @@ class RigConfig(BaseModel):
     kind: Literal["sim", "hardware"] = "sim"
     sim: dict[str, Any] = Field(default_factory=dict)
     devices: dict[str, DeviceConfig] = Field(default_factory=dict)
+    emulators: dict[str, Any] | None = None
 
     def model_post_init(self, __context: Any) -> None:
         for key in self.devices:
@@ -63,6 +71,12 @@ class RigConfig(BaseModel):
                 )
         if self.kind == "hardware" and not self.devices:
             raise ConfigurationError(f"rig '{self.name}': kind = 'hardware' needs at least one [devices.*] table")
+        if self.emulators is not None:
+            if self.kind != "hardware":
+                raise ConfigurationError(f"rig '{self.name}': [emulators] belongs to a kind = 'hardware' rig")
+            from farm_core.rig.emulator_settings import parse_emulator_settings
+
+            parse_emulator_settings(self.emulators, f"rig '{self.name}'")
 
 
 def format_validation_error(prefix: str, err: ValidationError) -> str:
@@ -83,12 +97,15 @@ def parse_rig_config(data: dict[str, Any], source: str = "<rig>") -> RigConfig:
 
 
 def load_rig_config(spec: str | Path) -> RigConfig:
-    """Load ``spec``: the string ``"sim"`` for the built-in simulated rig, or a path to a TOML rig file."""
+    """Load ``spec``: ``"sim"`` for the built-in simulated rig, a name of :data:`BUILTIN_RIG_FILES`
+    (``"emulated"``), or a path to a TOML rig file."""
     if str(spec) == "sim":
         return RigConfig(name="sim", kind="sim")
-    path = Path(spec)
+    path = BUILTIN_RIG_FILES.get(str(spec), Path(spec))
     if not path.is_file():
-        raise ConfigurationError(f"rig file '{path}' does not exist (use 'sim' for the simulated rig)")
+        raise ConfigurationError(
+            f"rig file '{path}' does not exist (use 'sim' for the simulated rig, 'emulated' for the emulated one)"
+        )
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:

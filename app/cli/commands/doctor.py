@@ -21,14 +21,14 @@ from app.cli.arguments import positive_float
 from app.cli.output import emit, progress
 from farm_core.devices.base import Device
 from farm_core.errors import ConfigurationError, FarmError
-from farm_core.rig.config import load_rig_config
+from farm_core.rig.config import RigConfig, load_rig_config
 from farm_core.rig.registry import driver_factory
 from farm_core.rig.rig import build_rig
 
 
 def register(sub: Any) -> None:
     p = sub.add_parser("doctor", help="check every configured device and say what to fix")
-    p.add_argument("--rig", default=os.environ.get("FARM_RIG", "sim"), help="'sim' or a rig TOML file")
+    p.add_argument("--rig", default=os.environ.get("FARM_RIG", "sim"), help="'sim', 'emulated' or a rig TOML file")
     p.add_argument("--timeout", type=positive_float, default=10.0, help="seconds allowed per device (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     p.set_defaults(handler=run)
@@ -90,8 +90,32 @@ def _with_timeout(device: Device[Any], timeout_s: float) -> dict[str, Any]:
 
 
 def diagnose(rig_spec: str, timeout_s: float = 10.0) -> dict[str, Any]:
-    """The doctor report for ``rig_spec`` (``"sim"`` or a TOML path) as a dict."""
+    """The doctor report for ``rig_spec`` (``"sim"``, ``"emulated"`` or a TOML path) as a dict.
+
+    An emulated rig's emulators run while its devices are checked; the report says where they listened.
+    """
     cfg = load_rig_config(rig_spec)
+    if cfg.emulators is None:
+        return diagnose_config(cfg, timeout_s)
+    from app.config import Settings
+    from app.services.emulated_rig import start_emulated_hardware
+
+    hardware = start_emulated_hardware(cfg, Settings().resolved_data_dir(), progress)
+    try:
+        report = diagnose_config(hardware.rig_config(), timeout_s)
+    finally:
+        hardware.stop()
+    report["emulators"] = {
+        "episode": hardware.media.episode_mcap,
+        "arm_host": hardware.arm_host,
+        "gripper_port": hardware.gripper_port,
+        "natnet_command_port": hardware.natnet_command_port,
+    }
+    return report
+
+
+def diagnose_config(cfg: RigConfig, timeout_s: float = 10.0) -> dict[str, Any]:
+    """The doctor report for a parsed rig (see :func:`diagnose`)."""
     report: dict[str, Any] = {"rig": cfg.name, "kind": cfg.kind, "devices": {}}
     devices: dict[str, tuple[str, Device[Any] | None, str | None]] = {}
     world: Any = None

@@ -8,7 +8,13 @@ from __future__ import annotations
 import argparse
 import sys
 from datetime import timedelta
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from app.cli.output import progress
+
+if TYPE_CHECKING:
+    from app.config import Settings
+    from app.services.lab import Lab
 
 #: how long the printed one-time login token stays valid
 LOGIN_TOKEN_TTL = timedelta(hours=24)
@@ -16,7 +22,7 @@ LOGIN_TOKEN_TTL = timedelta(hours=24)
 
 def register(sub: Any) -> None:
     p = sub.add_parser("serve", help="run the API, dashboard and live view on a rig")
-    p.add_argument("--rig", default=None, help="'sim' or a rig TOML file (default: FARM_RIG or sim)")
+    p.add_argument("--rig", default=None, help="'sim', 'emulated' or a rig TOML file (default: FARM_RIG or sim)")
     p.add_argument("--host", default=None, help="bind address (default: FARM_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="API port (default: FARM_PORT or 8000)")
     p.add_argument("--viser-port", type=int, default=None, help="live view port (default: FARM_VISER_PORT)")
@@ -26,11 +32,8 @@ def register(sub: Any) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from app.config import Settings
-    from app.main import build_lab, create_app
-    from app.services.tokens import create_token
+    from app.main import build_lab
     from farm_core.rig import load_rig_config
 
     overrides = {
@@ -45,7 +48,23 @@ def _serve(args: argparse.Namespace) -> int:
     from farm_core.force.estimator import feats_device
 
     feats_device(settings.feats_device)  # CUDA that torch does not see stops here, not at every recording
-    lab = build_lab(settings)  # its job workers get these settings in their environment (Settings.worker_env)
+    # its job workers get these settings in their environment (Settings.worker_env); an emulated rig's
+    # emulators start here and stop with the lab
+    lab = build_lab(settings, progress=progress)
+    try:
+        _serve_lab(args, settings, lab)
+    finally:
+        lab.stop_emulators()
+        lab.db.dispose()
+    return 0
+
+
+def _serve_lab(args: argparse.Namespace, settings: Settings, lab: Lab) -> None:
+    import uvicorn
+
+    from app.main import create_app
+    from app.services.tokens import create_token
+
     if not args.no_login_token:
         from app.db.base import utcnow
         from app.db.models import TokenKind
@@ -56,8 +75,4 @@ def _serve(args: argparse.Namespace) -> int:
         sys.stdout.write(f"FARM Lab is starting; open http://{host}:{settings.port}/?token={secret}\n")
         sys.stdout.flush()
     app = create_app(settings, lab=lab)
-    try:
-        uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info", access_log=False)
-    finally:
-        lab.db.dispose()
-    return 0
+    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info", access_log=False)

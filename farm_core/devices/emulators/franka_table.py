@@ -7,14 +7,18 @@ table at ``table_z_m`` (robot base frame). When the flange TCP goes below it, a 
 reported in ``O_F_ext_hat_K``/``K_F_ext_hat_K`` of the state stream, as a real FR3's estimate would be.
 
 Run: ``python -m farm_core.devices.emulators.franka_table --hostname 127.0.0.61 --table-z 0.45``; it prints
-``Connect to the server using '<host>'`` when ready. Needs ``franky-sim`` (``pip install franky-sim==1.0.4``).
+``Connect to the server using '<host>'`` when ready. Without ``--table-z`` it is franky-sim as it comes.
+``--exit-on-stdin-eof`` ends the server when its standard input closes, so a server started by another
+process (the emulated rig) never outlives it. Needs ``franky-sim`` (``pip install franky-sim==1.0.4``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
+import threading
 from typing import Any
 
 import numpy as np
@@ -70,24 +74,36 @@ def make_table_robot_class(base: type) -> type:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="franky-sim with a virtual table (force reactions)")
     parser.add_argument("--hostname", required=True, help="loopback address to serve on, e.g. 127.0.0.61")
-    parser.add_argument("--table-z", type=float, required=True, help="table height in the robot base (m)")
+    parser.add_argument(
+        "--table-z", type=float, default=None, help="table height in the robot base (m); none: no table"
+    )
     parser.add_argument("--stiffness", type=float, default=3000.0, help="table stiffness (N/m)")
+    parser.add_argument("--exit-on-stdin-eof", action="store_true", help="stop when standard input closes")
     args = parser.parse_args(argv)
     if not args.hostname.startswith("127."):
         parser.error("serve on a loopback address (127.0.0.0/8) only")
     import franky_sim
     from franky_sim.mujoco_simulator import FrankaMujocoRobot, MujocoSimulator
 
-    table_cls = make_table_robot_class(FrankaMujocoRobot)
+    if args.exit_on_stdin_eof:
+        threading.Thread(target=_exit_on_stdin_eof, name="stdin-eof", daemon=True).start()
     with MujocoSimulator(enable_visualization=False) as sim:
         robot = sim.add_robot()
-        robot.__class__ = table_cls
-        robot.table_z_m = args.table_z
-        robot.stiffness_n_per_m = args.stiffness
+        if args.table_z is not None:
+            robot.__class__ = make_table_robot_class(FrankaMujocoRobot)
+            robot.table_z_m = args.table_z
+            robot.stiffness_n_per_m = args.stiffness
         with franky_sim.SimulationServer(sim, hostname_candidates=[args.hostname]) as server:
             print(f"Connect to the server using '{robot.hostname}' as the robot IP address", flush=True)
             with contextlib.suppress(KeyboardInterrupt):
                 server.run_forever()
+
+
+def _exit_on_stdin_eof() -> None:
+    """Block until standard input closes, then end the process at once (the server thread does not return)."""
+    for _ in sys.stdin:
+        pass
+    os._exit(0)
 
 
 if __name__ == "__main__":
