@@ -20,7 +20,8 @@ from farm_core.devices.interfaces import Arm, Camera, Gripper, PoseTracker, Tact
 from farm_core.devices.samples import ArmState, CameraFrame, FloatArray, GripperState, PoseSample, TactileFrame
 from farm_core.errors import ConfigurationError, SafetyError
 from sim.contact import GelContact, TactileRenderer
-from sim.world import HookHandle, SimWorld
+from sim.step_hooks import HookHandle
+from sim.world import SimWorld
 
 
 class _Publishing:

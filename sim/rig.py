@@ -40,9 +40,11 @@ from farm_core.rig.config import format_validation_error
 from farm_core.rig.rig import Rig
 from sim.contact import TactileRenderer
 from sim.devices import ArmLimits, SimArm, SimCamera, SimGripper, SimPose, SimTactile, pose_from_xyz_rpy
+from sim.gripper_motor import XL430_PROFILE_VELOCITY_TICKS_S
 from sim.models.umi import GripperModelConfig
 from sim.scene_poses import SimScenePoses
-from sim.world import XL430_PROFILE_VELOCITY_TICKS_S, SimWorld, WorldConfig
+from sim.world import SimWorld
+from sim.world_config import WorldConfig
 
 log = logging.getLogger(__name__)
 

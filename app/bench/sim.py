@@ -61,7 +61,7 @@ def _script(world: Any, t_s: float, home: np.ndarray) -> None:
 
 
 def _world_config(profile_ticks_s: float | None) -> Any:
-    from sim.world import WorldConfig
+    from sim.world_config import WorldConfig
 
     return WorldConfig() if profile_ticks_s is None else WorldConfig(gripper_profile_velocity_ticks_s=profile_ticks_s)
 

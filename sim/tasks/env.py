@@ -40,9 +40,11 @@ from farm_core.control.rotation import matrix_from_pose9, pose9_from_matrix
 from farm_core.datasets.schema import ACTION_NAMES
 from farm_core.errors import ConfigurationError
 from sim.contact import TactileRenderer
+from sim.contact_loads import torque_magnitude_nm
 from sim.devices import SimGripper
 from sim.tasks.base import FloatArray, Outcome, Task
-from sim.world import SimWorld, WorldConfig, torque_magnitude_nm
+from sim.world import SimWorld
+from sim.world_config import WorldConfig
 
 ACTION_DIM = len(ACTION_NAMES["farm"])
 Scheme = Literal["dual", "width", "binary"]
@@ -65,7 +67,7 @@ class EnvConfig:
     ``binary_closed_below_m``: with the ``binary`` scheme an action's target width below this means
     "closed" (the vision-only gripper command), otherwise "open".
     The gripper's speed is the simulated XL430's Profile Velocity,
-    ``world.gripper_profile_velocity_ticks_s`` (:class:`sim.world.WorldConfig`).
+    ``world.gripper_profile_velocity_ticks_s`` (:class:`sim.world_config.WorldConfig`).
     """
 
     control_period_s: float = 0.04

@@ -15,7 +15,8 @@ import viser
 
 from app.bench.stream import ViserClient
 from app.live.scene import MujocoScene, geom_color
-from sim.world import SimWorld, WorldConfig
+from sim.world import SimWorld
+from sim.world_config import WorldConfig
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ import pytest
 from farm_core.errors import ConfigurationError, DeviceError
 from sim.models import SceneFragment, umi
 from sim.tasks import physics as ph
-from sim.world import SimWorld, WorldConfig
+from sim.world import SimWorld
+from sim.world_config import WorldConfig
 
 
 def test_clock_is_integer_steps_and_monotonic_across_resets() -> None:
@@ -227,7 +228,8 @@ def test_emergency_stop_needs_no_lock_and_holds_the_arm() -> None:
     """From another thread while the step lock is held: torque goes off at once, the set point freezes."""
     import threading
 
-    from sim.world import SimWorld, WorldConfig
+    from sim.world import SimWorld
+    from sim.world_config import WorldConfig
 
     world = SimWorld(WorldConfig(seed=0))
     try:

@@ -13,7 +13,7 @@ from sim.tasks import TASK_NAMES, make_task
 from sim.tasks.base import FAILURES
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.grape import GrapeTask
-from sim.world import WorldConfig
+from sim.world_config import WorldConfig
 
 
 def test_observation_has_every_stream_the_rig_produces() -> None:
