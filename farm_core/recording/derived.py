@@ -13,7 +13,7 @@ import numpy as np
 
 from farm_core.devices.samples import CameraFrame, TactileFrame
 from farm_core.errors import CalibrationError, ConfigurationError
-from farm_core.recording.recorder import DerivedStream
+from farm_core.recording.recorder_config import DerivedStream
 
 
 def feats_force_stream(pipeline: Any | None = None, sensor: Any | None = None) -> DerivedStream:

@@ -32,6 +32,13 @@ CONTACT_FEEL_N = 0.35
 #: once contact is felt the width target stays this far inside the contact width (m), enough for the
 #: position loop alone to press harder than the controller's force-mode threshold
 SQUEEZE_MARGIN_M = 0.0015
+#: largest error (m) of the expert's first aim at its pre-grasp point, across the approach axis: like a
+#: person, it reaches roughly toward the object, then aligns by sight before the final approach, so the
+#: demonstrations hold off-centre views and the corrections they call for (without them a policy that
+#: arrives a centimetre off has never seen how to recover: the covariate shift of behaviour cloning)
+AIM_ERROR_M = 0.025
+#: the random stream (with the episode seed) the aim error is drawn from
+_AIM_STREAM = 0xA1
 
 
 @dataclass(frozen=True)
@@ -81,9 +88,13 @@ class Expert(ABC):
 
     task_name: str = ""
 
-    def __init__(self, binary: bool = False, limits: MotionLimits | None = None) -> None:
+    def __init__(
+        self, binary: bool = False, limits: MotionLimits | None = None, aim_error_m: float = AIM_ERROR_M
+    ) -> None:
         self.binary = binary
         self.limits = limits or MotionLimits()
+        self.aim_error_m = aim_error_m
+        self._aim_unit = np.zeros(2)
         self.env: TaskEnv | None = None
         self.cmd: PoseCommand | None = None
         self.phase = "start"
@@ -111,7 +122,20 @@ class Expert(ABC):
         self.width_cmd = float(obs["width_m"])
         self.force_cmd = 0.0
         self.contact_width_m = None
+        self._aim_unit = self._draw_aim(env.seed)
         self._reset()
+
+    def _draw_aim(self, seed: int | None) -> FloatArray:
+        """This episode's aim error as (a, b) in units of ``aim_error_m``, uniform over the unit disc."""
+        rng = np.random.default_rng(None if seed is None else [int(seed), _AIM_STREAM])
+        r, theta = float(np.sqrt(rng.uniform())), float(rng.uniform(0.0, 2.0 * np.pi))
+        return np.array([r * np.cos(theta), r * np.sin(theta)])
+
+    def aimed(self, point: FloatArray, R: FloatArray) -> FloatArray:
+        """``point`` (world, m) moved by this episode's aim error across the approach axis ``R[:, 2]``
+        (along the gripper's x and y axes): where the expert first reaches before it aligns."""
+        a, b = self._aim_unit * self.aim_error_m
+        return np.asarray(point, dtype=np.float64) + a * R[:, 0] + b * R[:, 1]
 
     def _reset(self) -> None:  # noqa: B027 (optional hook)
         """Task-specific episode state."""

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.experts.base import Expert, MotionLimits, top_down
+from sim.experts.base import AIM_ERROR_M, Expert, MotionLimits, top_down
 
 
 @dataclass(frozen=True)
@@ -26,8 +26,10 @@ class GrapeExpertConfig:
 class GrapeExpert(Expert):
     task_name = "grape"
 
-    def __init__(self, binary: bool = False, config: GrapeExpertConfig | None = None) -> None:
-        super().__init__(binary, MotionLimits(speed_m_s=0.15))
+    def __init__(
+        self, binary: bool = False, config: GrapeExpertConfig | None = None, aim_error_m: float = AIM_ERROR_M
+    ) -> None:
+        super().__init__(binary, aim_error_m=aim_error_m, limits=MotionLimits(speed_m_s=0.15))
         self.config = config or GrapeExpertConfig()
 
     def _reset(self) -> None:
@@ -47,9 +49,14 @@ class GrapeExpert(Expert):
         if self.phase == "start":
             self.release(c.open_width_m)
             self.goto("approach")
+        above = self._tcp_for_pad(grape + np.array([0.0, 0.0, c.approach_height_m]))
         if self.phase == "approach":
             self.grasp_xyz = np.array(grape)
-            if self.cmd.toward(self._tcp_for_pad(grape + np.array([0.0, 0.0, c.approach_height_m])), self.R):
+            if self.cmd.toward(self.aimed(above, self.R), self.R):
+                self.goto("align")
+        elif self.phase == "align":
+            self.grasp_xyz = np.array(grape)
+            if self.cmd.toward(above, self.R, speed_scale=0.4):
                 self.goto("descend")
         elif self.phase == "descend":
             if self.cmd.toward(self._tcp_for_pad(self.grasp_xyz), self.R, speed_scale=0.4):

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from farm_core.control.rotation import matrix_from_axis_angle
-from sim.experts.base import Expert, MotionLimits
+from sim.experts.base import AIM_ERROR_M, Expert, MotionLimits
 from sim.tasks.base import FloatArray
 
 #: fingers horizontal, approaching along world +x, pinching along world y (gel pad on the -y side), the
@@ -42,8 +42,10 @@ class PlantExpertConfig:
 class PlantExpert(Expert):
     task_name = "plant"
 
-    def __init__(self, binary: bool = False, config: PlantExpertConfig | None = None) -> None:
-        super().__init__(binary, MotionLimits(speed_m_s=0.15))
+    def __init__(
+        self, binary: bool = False, config: PlantExpertConfig | None = None, aim_error_m: float = AIM_ERROR_M
+    ) -> None:
+        super().__init__(binary, aim_error_m=aim_error_m, limits=MotionLimits(speed_m_s=0.15))
         self.config = config or PlantExpertConfig()
 
     def _reset(self) -> None:
@@ -66,7 +68,10 @@ class PlantExpert(Expert):
             self.pinch = tip + np.array([0.0, 0.0, c.pinch_height_m])
             self.goto("pregrasp")
         if self.phase == "pregrasp":
-            if self.cmd.toward(self._tcp_for_pinch(self.pinch) - c.standoff_m * app, self.R):
+            if self.cmd.toward(self.aimed(self._tcp_for_pinch(self.pinch) - c.standoff_m * app, self.R), self.R):
+                self.goto("align")
+        elif self.phase == "align":
+            if self.cmd.toward(self._tcp_for_pinch(self.pinch) - c.standoff_m * app, self.R, speed_scale=0.4):
                 self.goto("approach")
         elif self.phase == "approach":
             if self.cmd.toward(self._tcp_for_pinch(self.pinch), self.R, speed_scale=0.4):

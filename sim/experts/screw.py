@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.experts.base import Expert, MotionLimits, top_down
+from sim.experts.base import AIM_ERROR_M, Expert, MotionLimits, top_down
 from sim.tasks.base import FloatArray
 from sim.tasks.screw import key_arm_point
 
@@ -44,8 +44,10 @@ class ScrewExpertConfig:
 class ScrewExpert(Expert):
     task_name = "screw"
 
-    def __init__(self, binary: bool = False, config: ScrewExpertConfig | None = None) -> None:
-        super().__init__(binary, MotionLimits(speed_m_s=0.12, angular_speed_rad_s=1.0))
+    def __init__(
+        self, binary: bool = False, config: ScrewExpertConfig | None = None, aim_error_m: float = AIM_ERROR_M
+    ) -> None:
+        super().__init__(binary, aim_error_m=aim_error_m, limits=MotionLimits(speed_m_s=0.12, angular_speed_rad_s=1.0))
         self.config = config or ScrewExpertConfig()
 
     def _reset(self) -> None:
@@ -72,7 +74,10 @@ class ScrewExpert(Expert):
         h = self.heading0 - self.turned_rad
         R = top_down(h) if self.phase not in ("hold", "release", "retreat") else self.cmd.R
         if self.phase == "approach":
-            if self.cmd.toward(self._tcp(axis, h, self.arm_z0) + np.array([0.0, 0.0, 0.06]), R):
+            if self.cmd.toward(self.aimed(self._tcp(axis, h, self.arm_z0) + np.array([0.0, 0.0, 0.06]), R), R):
+                self.goto("align")
+        elif self.phase == "align":
+            if self.cmd.toward(self._tcp(axis, h, self.arm_z0) + np.array([0.0, 0.0, 0.06]), R, speed_scale=0.4):
                 self.goto("descend")
         elif self.phase == "descend":
             if self.cmd.toward(self._tcp(axis, h, self.arm_z0), R, speed_scale=0.4):

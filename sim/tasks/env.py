@@ -270,6 +270,11 @@ class TaskEnv:
         """The observation of the current state (as ``reset``/``step`` return it)."""
         return self._obs()
 
+    @property
+    def seed(self) -> int | None:
+        """The seed of the current episode (None: reset without one)."""
+        return self._seed
+
     def privileged(self) -> dict[str, Any]:
         """Task state a scripted expert may use for motion (object poses, parameters)."""
         return self.task.privileged(self.world.model, self.world.data)

@@ -17,7 +17,7 @@ from farm_core.eval.observation import (
     PolicyObservationAdapter,
 )
 from farm_core.recording.channels import decode_jpeg, encode_jpeg
-from farm_core.recording.recorder import RecorderConfig
+from farm_core.recording.recorder_config import RecorderConfig
 
 
 def _fake_obs(rng: np.random.Generator, t_ns: int = 0, width_m: float = 0.02) -> dict[str, object]:
