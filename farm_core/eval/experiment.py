@@ -32,6 +32,7 @@ from farm_core.eval.experiment_report import (
     markdown_report,
     write_experiment_plots,
 )
+from farm_core.policy.config import POLICY_PRESETS, TRAIN_PRESETS, check_preset
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +91,11 @@ class ExperimentProfile:
 
     def fingerprint(self) -> str:
         """What a stage's result depends on: every field but the name and which tasks and variants run (a
-        run of a subset, ``--tasks``, makes the same stages as the whole profile, so they are shared)."""
+        run of a subset, ``--tasks``, makes the same stages as the whole profile, so they are shared), and
+        the content of its training preset (a preset that changes makes other policies)."""
         d = {k: v for k, v in self.to_dict().items() if k not in ("name", "tasks", "variants")}
+        preset = check_preset(self.train_preset)
+        d["preset"] = {"policy": POLICY_PRESETS[preset], "train": TRAIN_PRESETS[preset]}
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
