@@ -21,7 +21,7 @@ def test_status_shows_the_simulated_rig(api: httpx.Client) -> None:
     assert r.status_code == 200
     body = r.json()
     assert body["state"] == "idle", body
-    assert body["is_sim"] is True
+    assert body["is_sim"] is True and body["kind"] == "sim"
     assert set(body["devices"]) == {"camera", "tactile", "pose", "gripper", "arm"}
     assert all(d["connected"] for d in body["devices"].values())
     time.sleep(0.3)
