@@ -76,6 +76,9 @@ class PolicyConfig(_Frozen):
     #: denoise the action's x, y, z as offsets from the current TCP position (UMI's relative trajectory,
     #: farm_core.policy.relative); inputs and outputs stay absolute
     relative_position_actions: bool = False
+    #: condition on the observed x, y, z relative to the current one (the past steps' motion) instead of the
+    #: absolute position: where to go must then come from the images (farm_core.policy.relative)
+    relative_position_state: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> PolicyConfig:
@@ -108,10 +111,10 @@ class PolicyConfig(_Frozen):
             raise ValueError("norm_min_range and state_position_noise_m must be >= 0")
         if self.state_position_noise_m > 0 and not {"x", "y", "z"} <= set(self.state_names):
             raise ValueError("state_position_noise_m needs x, y and z among the state_names")
-        if self.relative_position_actions and not (
+        if (self.relative_position_actions or self.relative_position_state) and not (
             {"x", "y", "z"} <= set(self.state_names) and {"x", "y", "z"} <= set(self.action_names)
         ):
-            raise ValueError("relative_position_actions needs x, y and z among the state and action names")
+            raise ValueError("relative positions need x, y and z among the state and action names")
         return self
 
     @property

@@ -23,7 +23,7 @@ from farm_core.datasets.schema import ACTION, STATE, Stats
 from farm_core.errors import DataError
 from farm_core.policy.config import PolicyConfig
 from farm_core.policy.normalize import Normalizer
-from farm_core.policy.relative import RELATIVE_ACTION, RelativeActions
+from farm_core.policy.relative import RELATIVE_ACTION, RELATIVE_STATE, RelativeActions
 from farm_core.policy.unet import ConditionalUnet1d
 from farm_core.policy.vision import RgbEncoder
 
@@ -57,17 +57,20 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.stats = dict(stats)
-        #: the action's x, y, z relative to the current position (None: absolute, the dataset's own)
-        self.relative = (
-            RelativeActions(config.state_names, config.action_names) if config.relative_position_actions else None
+        relative = config.relative_position_actions or config.relative_position_state
+        #: positions relative to the current one (None: absolute, the dataset's own)
+        self.relative = RelativeActions(config.state_names, config.action_names) if relative else None
+        self._action_key = RELATIVE_ACTION if config.relative_position_actions else ACTION
+        self._state_key = RELATIVE_STATE if config.relative_position_state else STATE
+        for key in {self._action_key, self._state_key} - {ACTION, STATE}:
+            if key not in self.stats:
+                raise DataError(
+                    f"a policy with relative positions needs '{key}' statistics "
+                    "(farm_core.policy.relative.policy_stats of the training windows)"
+                )
+        self.normalizer = Normalizer(
+            stats, config.image_features, (self._state_key, self._action_key), config.norm_min_range
         )
-        if self.relative is not None and RELATIVE_ACTION not in self.stats:
-            raise DataError(
-                f"a policy with relative_position_actions needs '{RELATIVE_ACTION}' statistics "
-                "(farm_core.policy.relative.relative_action_stats of the training windows)"
-            )
-        self._action_key = RELATIVE_ACTION if self.relative is not None else ACTION
-        self.normalizer = Normalizer(stats, config.image_features, (STATE, self._action_key), config.norm_min_range)
         self.rgb_encoders = nn.ModuleList([RgbEncoder(config) for _ in config.image_features])
         self.unet = ConditionalUnet1d(config)
         self.noise_scheduler = make_scheduler(config, "DDPM")
@@ -90,15 +93,25 @@ class DiffusionPolicy(nn.Module):
 
     def normalize_batch(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Raw batch (images in [0, 1]) -> normalised copies of the features the policy uses."""
-        out: dict[str, Tensor] = {}
-        for name in (*self.config.image_features, STATE):
-            out[name] = self.normalizer.normalize(name, batch[name])
+        out: dict[str, Tensor] = {
+            name: self.normalizer.normalize(name, batch[name]) for name in self.config.image_features
+        }
+        out[STATE] = self.normalized_state(batch[STATE])
         if ACTION in batch:
             action = batch[ACTION]
-            if self.relative is not None:
+            if self._action_key == RELATIVE_ACTION:
+                assert self.relative is not None
                 action = self.relative.to_relative(action, batch[STATE])
             out[ACTION] = self.normalizer.normalize(self._action_key, action)
         return out
+
+    def normalized_state(self, state: Tensor) -> Tensor:
+        """Raw ``state (B, n_obs, D)`` -> the normalised state the policy is conditioned on (positions
+        relative to the current one with ``relative_position_state``)."""
+        if self._state_key == RELATIVE_STATE:
+            assert self.relative is not None
+            state = self.relative.state_to_relative(state)
+        return self.normalizer.normalize(self._state_key, state)
 
     def image_features(self, batch_norm: Mapping[str, Tensor]) -> Tensor:
         """``(B, n_obs, n_images * feature_dim)`` from normalised images ``(B, n_obs, C, H, W)``."""
@@ -211,7 +224,8 @@ class DiffusionPolicy(nn.Module):
         start = cfg.n_obs_steps - 1
         executed = actions_norm[:, start : start + cfg.n_action_steps]
         actions = self.normalizer.unnormalize(self._action_key, executed.float())
-        if self.relative is not None:
+        if self._action_key == RELATIVE_ACTION:
+            assert self.relative is not None
             actions = self.relative.to_absolute(actions, batch[STATE].to(actions.device))
         return actions
 

@@ -242,7 +242,7 @@ class FastSampler:
         """``(B, global_cond_dim)`` from a raw batch (normalisation and centre crop as in eval mode)."""
         p = self.policy
         cfg = self.config
-        state = p.normalizer.normalize(STATE, batch[STATE])
+        state = p.normalized_state(batch[STATE])
         b, s = state.shape[:2]
         parts = [state]
         for name, enc in zip(cfg.image_features, self.encoders, strict=True):

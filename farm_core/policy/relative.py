@@ -30,6 +30,8 @@ if TYPE_CHECKING:
 
 #: the statistics key of the relative action representation (the action's, with offsets for x, y, z)
 RELATIVE_ACTION = "action.relative"
+#: the statistics key of the relative state (x, y, z of every observed step minus the current one)
+RELATIVE_STATE = "observation.state.relative"
 POSITION_NAMES = ("x", "y", "z")
 #: windows per batch when the statistics are gathered from a source without vector access
 _STATS_BATCH = 256
@@ -66,6 +68,13 @@ class RelativeActions:
         out[..., self.action_idx] = action[..., self.action_idx] + self._current(state).to(action.dtype)
         return out
 
+    def state_to_relative(self, state: Tensor) -> Tensor:
+        """``state (B, n_obs, D)`` with x, y, z of every step minus the current step's: the current position
+        becomes 0 and the earlier steps hold the motion that led to it (UMI's relative proprioception)."""
+        out = state.clone()
+        out[..., self.state_idx] = state[..., self.state_idx] - self._current(state)
+        return out
+
 
 def _vector_windows(source: object) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """``(state (N, n_obs, D), action (N, T, A))`` of every window of ``source``."""
@@ -82,14 +91,7 @@ def _vector_windows(source: object) -> tuple[npt.NDArray[np.float64], npt.NDArra
     return np.concatenate(states), np.concatenate(actions)
 
 
-def relative_action_stats(source: object, state_names: Sequence[str], action_names: Sequence[str]) -> Stats:
-    """Per-component statistics of the relative action chunks over every window of ``source`` (a
-    :class:`~farm_core.policy.data.WindowSource`; its ``vector_windows()`` is used when it has one)."""
-    state, action = _vector_windows(source)
-    if len(state) == 0:
-        raise DataError("no windows to compute relative action statistics from")
-    rel = RelativeActions(state_names, action_names)
-    flat = rel.to_relative(torch.from_numpy(action), torch.from_numpy(state)).numpy().reshape(-1, action.shape[-1])
+def _stats(flat: npt.NDArray[np.float64]) -> Stats:
     return Stats(
         min=flat.min(axis=0).tolist(),
         max=flat.max(axis=0).tolist(),
@@ -98,11 +100,30 @@ def relative_action_stats(source: object, state_names: Sequence[str], action_nam
     )
 
 
+def relative_action_stats(source: object, state_names: Sequence[str], action_names: Sequence[str]) -> Stats:
+    """Per-component statistics of the relative action chunks over every window of ``source`` (a
+    :class:`~farm_core.policy.data.WindowSource`; its ``vector_windows()`` is used when it has one)."""
+    return relative_stats(source, state_names, action_names)[RELATIVE_ACTION]
+
+
+def relative_stats(source: object, state_names: Sequence[str], action_names: Sequence[str]) -> dict[str, Stats]:
+    """:data:`RELATIVE_ACTION` and :data:`RELATIVE_STATE` statistics over every window of ``source``."""
+    state, action = _vector_windows(source)
+    if len(state) == 0:
+        raise DataError("no windows to compute relative action statistics from")
+    rel = RelativeActions(state_names, action_names)
+    s, a = torch.from_numpy(state), torch.from_numpy(action)
+    return {
+        RELATIVE_ACTION: _stats(rel.to_relative(a, s).numpy().reshape(-1, action.shape[-1])),
+        RELATIVE_STATE: _stats(rel.state_to_relative(s).numpy().reshape(-1, state.shape[-1])),
+    }
+
+
 def policy_stats(config: PolicyConfig, source: object) -> dict[str, Stats]:
     """The normalisation statistics a policy of ``config`` trains with on ``source`` (a
-    :class:`~farm_core.policy.data.WindowSource`): the dataset's, plus :data:`RELATIVE_ACTION` over its
-    windows when the policy denoises relative positions."""
+    :class:`~farm_core.policy.data.WindowSource`): the dataset's, plus :data:`RELATIVE_ACTION` and
+    :data:`RELATIVE_STATE` over its windows when the policy uses relative positions."""
     stats = dict(source.stats)  # type: ignore[attr-defined]
-    if config.relative_position_actions:
-        stats[RELATIVE_ACTION] = relative_action_stats(source, config.state_names, config.action_names)
+    if config.relative_position_actions or config.relative_position_state:
+        stats.update(relative_stats(source, config.state_names, config.action_names))
     return stats

@@ -104,3 +104,30 @@ def test_a_relative_policy_trains_saves_loads_and_predicts_absolute_targets(tmp_
     # every target lies within the offsets seen in training around the current position: absolute again
     xyz = chunk[:, [names.index(n) for n in "xyz"]]
     assert np.all(xyz >= current + lo - 1e-4) and np.all(xyz <= current + hi + 1e-4)
+
+
+def test_a_relative_state_conditions_on_motion_not_on_where_the_arm_is(tmp_path: Path) -> None:
+    path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
+    ds = WindowDataset(path, 2, 32)
+    pcfg = _small(ds, relative_position_state=True)
+    policy = DiffusionPolicy(pcfg, policy_stats(pcfg, ds)).eval()  # type: ignore[arg-type]
+    batch = ds.get_batch([3, 11])
+    names = list(pcfg.state_names)  # type: ignore[attr-defined]
+    xyz = [names.index(n) for n in "xyz"]
+    moved = {k: v.clone() for k, v in batch.items()}
+    moved[STATE][..., xyz] += torch.tensor([0.05, -0.03, 0.02])  # the whole window 5 cm elsewhere
+    assert torch.allclose(policy.normalized_state(batch[STATE]), policy.normalized_state(moved[STATE]), atol=1e-5)
+    # the current step's position is the origin, the earlier step holds the motion to it
+    rel = policy.relative
+    assert rel is not None
+    assert torch.allclose(rel.state_to_relative(batch[STATE])[:, -1, xyz], torch.zeros(2, 3))
+    assert torch.allclose(
+        rel.state_to_relative(batch[STATE])[:, 0, xyz], batch[STATE][:, 0, xyz] - batch[STATE][:, -1, xyz]
+    )
+    # the fast sampler conditions the same way as the reference path
+    from farm_core.policy.fast import FastSampler
+
+    fast = FastSampler(policy)
+    assert torch.allclose(
+        fast.global_conditioning(batch), policy.global_conditioning(policy.normalize_batch(batch)), atol=1e-5
+    )
