@@ -16,14 +16,10 @@ from farm_core.devices.dynamixel import (
     DynamixelGripper,
     DynamixelSettings,
 )
-from farm_core.devices.emulators.dynamixel_pty import (
-    HW_ERR_OVERLOAD,
+from farm_core.devices.emulators.dynamixel_protocol import (
     INST_PING,
     INST_READ,
-    FaultMode,
-    MotorPhysics,
     PacketParser,
-    XL430Emulator,
     crc16,
     decode_packet,
     encode_instruction,
@@ -31,6 +27,9 @@ from farm_core.devices.emulators.dynamixel_pty import (
     stuff,
     unstuff,
 )
+from farm_core.devices.emulators.dynamixel_pty import XL430Emulator
+from farm_core.devices.emulators.xl430_control_table import HW_ERR_OVERLOAD
+from farm_core.devices.emulators.xl430_motor import FaultMode, MotorPhysics
 from farm_core.errors import CommunicationError, ConfigurationError, DeviceError, StaleSampleError
 
 

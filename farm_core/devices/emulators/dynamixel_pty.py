@@ -3,12 +3,14 @@
 The emulator opens a pty pair (master kept here, slave path handed to the driver as its serial port) and
 runs a thread that parses instruction packets from the byte stream and answers with status packets:
 
-- framing: header ``FF FF FD 00``, ID, 16-bit length, instruction, parameters, CRC-16 (polynomial 0x8005,
-  the DYNAMIXEL table), byte stuffing ``FF FF FD`` -> ``FF FF FD FD`` inside instruction/parameters;
-- instructions: PING, READ, WRITE, SYNC_READ, SYNC_WRITE, REBOOT (others answer "instruction error");
-- the XL430-W250-T control table (EEPROM writable only with torque off, read-only fields refused);
-- motor dynamics: first-order position tracking with the profile/velocity limit, an optional object that
-  blocks closing (ticks increasing) and makes the present load rise, capped by the PWM limit;
+- framing (:mod:`.dynamixel_protocol`): header ``FF FF FD 00``, ID, 16-bit length, instruction,
+  parameters, CRC-16, byte stuffing inside instruction/parameters;
+- instructions (here): PING, READ, WRITE, SYNC_READ, SYNC_WRITE, REBOOT (others answer "instruction error");
+- the XL430-W250-T control table (:mod:`.xl430_control_table`; EEPROM writable only with torque off,
+  read-only fields refused, see :class:`~.xl430_motor.Motor`);
+- motor dynamics (:mod:`.xl430_motor`): first-order position tracking with the profile/velocity limit, an
+  optional object that blocks closing (ticks increasing) and makes the present load rise, capped by the
+  PWM limit;
 - fault injection: no answer (timeouts), corrupted CRC, hardware-error alert, and unplugging the cable.
 
 Example::
@@ -27,387 +29,28 @@ import threading
 import time
 import tty
 from collections.abc import Iterable
-from dataclasses import dataclass
-from enum import Enum
+
+from farm_core.devices.emulators.dynamixel_protocol import (
+    BROADCAST_ID,
+    ERR_ACCESS,
+    ERR_CRC,
+    ERR_DATA_LENGTH,
+    ERR_INSTRUCTION,
+    ERRBIT_ALERT,
+    INST_PING,
+    INST_READ,
+    INST_REBOOT,
+    INST_SYNC_READ,
+    INST_SYNC_WRITE,
+    INST_WRITE,
+    Packet,
+    PacketParser,
+    encode_status,
+)
+from farm_core.devices.emulators.xl430_control_table import TABLE_SIZE, XL430_MODEL_NUMBER
+from farm_core.devices.emulators.xl430_motor import FaultMode, Motor, MotorPhysics
 
 log = logging.getLogger(__name__)
-
-# ---------------------------------------------------------------------------------------------------------
-# protocol 2.0 framing
-# ---------------------------------------------------------------------------------------------------------
-
-HEADER = bytes((0xFF, 0xFF, 0xFD, 0x00))
-BROADCAST_ID = 0xFE
-
-INST_PING = 0x01
-INST_READ = 0x02
-INST_WRITE = 0x03
-INST_REBOOT = 0x08
-INST_STATUS = 0x55
-INST_SYNC_READ = 0x82
-INST_SYNC_WRITE = 0x83
-
-ERR_RESULT_FAIL = 0x01
-ERR_INSTRUCTION = 0x02
-ERR_CRC = 0x03
-ERR_DATA_RANGE = 0x04
-ERR_DATA_LENGTH = 0x05
-ERR_DATA_LIMIT = 0x06
-ERR_ACCESS = 0x07
-ERRBIT_ALERT = 0x80
-
-#: Hardware Error Status (address 70) bits
-HW_ERR_INPUT_VOLTAGE = 0x01
-HW_ERR_OVERHEATING = 0x04
-HW_ERR_ENCODER = 0x08
-HW_ERR_ELECTRICAL_SHOCK = 0x10
-HW_ERR_OVERLOAD = 0x20
-
-
-def _make_crc_table() -> tuple[int, ...]:
-    table = []
-    for i in range(256):
-        crc = i << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-CRC_TABLE = _make_crc_table()
-
-
-def crc16(data: bytes | bytearray) -> int:
-    """DYNAMIXEL CRC-16 (CRC-16/BUYPASS: polynomial 0x8005, initial value 0, no reflection)."""
-    crc = 0
-    for byte in data:
-        crc = ((crc << 8) ^ CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]) & 0xFFFF
-    return crc
-
-
-def stuff(body: bytes) -> bytes:
-    """Insert a 0xFD after every ``FF FF FD`` in ``body`` (instruction/error + parameters)."""
-    out = bytearray()
-    for b in body:
-        out.append(b)
-        if b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF:
-            out.append(0xFD)
-    return bytes(out)
-
-
-def unstuff(body: bytes) -> bytes:
-    """Remove the stuffing byte after every ``FF FF FD`` (inverse of :func:`stuff`)."""
-    out = bytearray()
-    i = 0
-    while i < len(body):
-        b = body[i]
-        out.append(b)
-        stuffed = b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF
-        if stuffed and i + 1 < len(body) and body[i + 1] == 0xFD:
-            i += 1  # skip the stuffing byte
-        i += 1
-    return bytes(out)
-
-
-def encode_packet(dxl_id: int, body: bytes) -> bytes:
-    """A whole packet: header, ``dxl_id``, length, stuffed ``body`` (instruction + params), CRC."""
-    stuffed = stuff(body)
-    length = len(stuffed) + 2
-    head = HEADER + bytes((dxl_id & 0xFF, length & 0xFF, (length >> 8) & 0xFF))
-    packet = head + stuffed
-    crc = crc16(packet)
-    return packet + bytes((crc & 0xFF, crc >> 8))
-
-
-def encode_instruction(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
-    """An instruction packet (as a driver would send it)."""
-    return encode_packet(dxl_id, bytes((instruction,)) + params)
-
-
-def encode_status(dxl_id: int, error: int, params: bytes = b"") -> bytes:
-    """A status packet (as a device answers)."""
-    return encode_packet(dxl_id, bytes((INST_STATUS, error & 0xFF)) + params)
-
-
-@dataclass(frozen=True)
-class Packet:
-    """A decoded packet: ``dxl_id``, ``instruction`` and unstuffed ``params``; ``crc_ok`` False on a CRC error."""
-
-    dxl_id: int
-    instruction: int
-    params: bytes
-    crc_ok: bool
-
-
-class PacketParser:
-    """Incremental parser of a protocol 2.0 byte stream (resynchronises on the header)."""
-
-    def __init__(self) -> None:
-        self._buf = bytearray()
-
-    def feed(self, data: bytes) -> list[Packet]:
-        """Add received bytes; return every complete packet found."""
-        self._buf.extend(data)
-        packets: list[Packet] = []
-        while True:
-            idx = self._buf.find(HEADER)
-            if idx < 0:
-                # keep a possible partial header at the end
-                del self._buf[: max(0, len(self._buf) - 3)]
-                return packets
-            if idx > 0:
-                del self._buf[:idx]
-            if len(self._buf) < 7:
-                return packets
-            length = self._buf[5] | (self._buf[6] << 8)
-            total = 7 + length
-            if length < 3 or length > 1024:
-                del self._buf[:1]
-                continue
-            if len(self._buf) < total:
-                return packets
-            raw = bytes(self._buf[:total])
-            del self._buf[:total]
-            crc = raw[-2] | (raw[-1] << 8)
-            body = unstuff(raw[7:-2])
-            packets.append(Packet(raw[4], body[0], body[1:], crc16(raw[:-2]) == crc))
-
-
-def decode_packet(raw: bytes) -> Packet:
-    """Decode exactly one packet (raises ValueError when ``raw`` holds none)."""
-    got = PacketParser().feed(raw)
-    if not got:
-        raise ValueError("no complete DYNAMIXEL protocol 2.0 packet in the data")
-    return got[0]
-
-
-# ---------------------------------------------------------------------------------------------------------
-# XL430-W250-T control table
-# ---------------------------------------------------------------------------------------------------------
-
-
-class Access(Enum):
-    R = "R"
-    RW = "RW"
-
-
-@dataclass(frozen=True)
-class Field:
-    name: str
-    address: int
-    size: int
-    access: Access
-    default: int
-    eeprom: bool = False
-    signed: bool = False
-    minimum: int | None = None
-    maximum: int | None = None
-
-
-XL430_MODEL_NUMBER = 1060
-TABLE_SIZE = 147
-
-_R, _RW = Access.R, Access.RW
-
-#: (name, address, size, access, default, eeprom, signed, min, max); from the XL430-W250-T e-manual
-XL430_FIELDS: tuple[Field, ...] = (
-    Field("model_number", 0, 2, _R, XL430_MODEL_NUMBER, True),
-    Field("model_information", 2, 4, _R, 0, True),
-    Field("firmware_version", 6, 1, _R, 46, True),
-    Field("id", 7, 1, _RW, 1, True, False, 0, 252),
-    Field("baud_rate", 8, 1, _RW, 1, True, False, 0, 7),
-    Field("return_delay_time", 9, 1, _RW, 250, True, False, 0, 254),
-    Field("drive_mode", 10, 1, _RW, 0, True, False, 0, 13),
-    Field("operating_mode", 11, 1, _RW, 3, True),
-    Field("secondary_id", 12, 1, _RW, 255, True, False, 0, 255),
-    Field("protocol_type", 13, 1, _RW, 2, True, False, 1, 2),
-    Field("homing_offset", 20, 4, _RW, 0, True, True, -1044479, 1044479),
-    Field("moving_threshold", 24, 4, _RW, 10, True, False, 0, 1023),
-    Field("temperature_limit", 31, 1, _RW, 72, True, False, 0, 100),
-    Field("max_voltage_limit", 32, 2, _RW, 140, True, False, 60, 140),
-    Field("min_voltage_limit", 34, 2, _RW, 60, True, False, 60, 140),
-    Field("pwm_limit", 36, 2, _RW, 885, True, False, 0, 885),
-    Field("velocity_limit", 44, 4, _RW, 265, True, False, 0, 1023),
-    Field("max_position_limit", 48, 4, _RW, 4095, True, False, 0, 4095),
-    Field("min_position_limit", 52, 4, _RW, 0, True, False, 0, 4095),
-    Field("startup_configuration", 60, 1, _RW, 0, True, False, 0, 3),
-    Field("shutdown", 63, 1, _RW, 52, True, False, 0, 255),
-    Field("torque_enable", 64, 1, _RW, 0, False, False, 0, 1),
-    Field("led", 65, 1, _RW, 0, False, False, 0, 1),
-    Field("status_return_level", 68, 1, _RW, 2, False, False, 0, 2),
-    Field("registered_instruction", 69, 1, _R, 0),
-    Field("hardware_error_status", 70, 1, _R, 0),
-    Field("velocity_i_gain", 76, 2, _RW, 1000, False, False, 0, 16383),
-    Field("velocity_p_gain", 78, 2, _RW, 100, False, False, 0, 16383),
-    Field("position_d_gain", 80, 2, _RW, 0, False, False, 0, 16383),
-    Field("position_i_gain", 82, 2, _RW, 0, False, False, 0, 16383),
-    Field("position_p_gain", 84, 2, _RW, 640, False, False, 0, 16383),
-    Field("feedforward_2nd_gain", 88, 2, _RW, 0, False, False, 0, 16383),
-    Field("feedforward_1st_gain", 90, 2, _RW, 0, False, False, 0, 16383),
-    Field("bus_watchdog", 98, 1, _RW, 0, False, False, 0, 127),
-    Field("goal_pwm", 100, 2, _RW, 885, False, True),
-    Field("goal_velocity", 104, 4, _RW, 0, False, True),
-    Field("profile_acceleration", 108, 4, _RW, 0, False, False, 0, 32767),
-    Field("profile_velocity", 112, 4, _RW, 0, False, False, 0, 32767),
-    Field("goal_position", 116, 4, _RW, 0, False, True),
-    Field("realtime_tick", 120, 2, _R, 0),
-    Field("moving", 122, 1, _R, 0),
-    Field("moving_status", 123, 1, _R, 0),
-    Field("present_pwm", 124, 2, _R, 0, False, True),
-    Field("present_load", 126, 2, _R, 0, False, True),
-    Field("present_velocity", 128, 4, _R, 0, False, True),
-    Field("present_position", 132, 4, _R, 0, False, True),
-    Field("velocity_trajectory", 136, 4, _R, 0, False, True),
-    Field("position_trajectory", 140, 4, _R, 0, False, True),
-    Field("present_input_voltage", 144, 2, _R, 120),
-    Field("present_temperature", 146, 1, _R, 30),
-)
-FIELDS_BY_NAME = {f.name: f for f in XL430_FIELDS}
-FIELDS_BY_ADDRESS = {f.address: f for f in XL430_FIELDS}
-
-OPERATING_MODES = {1: "velocity", 3: "position", 4: "extended_position", 16: "pwm"}
-EXTENDED_POSITION_LIMIT = 1_048_575
-#: XL430 units
-RPM_PER_VELOCITY_UNIT = 0.229
-TICKS_PER_REV = 4096
-PWM_MAX = 885
-
-
-def _to_unsigned(value: int, size: int) -> int:
-    return value & ((1 << (8 * size)) - 1)
-
-
-def _to_signed(value: int, size: int) -> int:
-    bits = 8 * size
-    return value - (1 << bits) if value & (1 << (bits - 1)) else value
-
-
-class FaultMode(Enum):
-    """What the emulated motor does with instruction packets addressed to it."""
-
-    NONE = "none"
-    NO_ANSWER = "no_answer"  #: parse but never answer (the driver times out)
-    BAD_CRC = "bad_crc"  #: answer with a corrupted CRC
-
-
-@dataclass
-class MotorPhysics:
-    """Simple XL430 + gripper dynamics.
-
-    ``time_constant_s``: first-order tracking of the goal; ``max_velocity`` follows the Velocity Limit and
-    Profile Velocity registers. An object between the fingers sits at ``obstacle_ticks`` (closing = ticks
-    increasing) with stiffness ``obstacle_stiffness_load_per_tick`` (load units of 0.1 % per tick of
-    penetration); the motor's stall load is ``stall_load`` (0.1 % of max torque) scaled by PWM limit/885;
-    ``load_per_tick_error`` maps the remaining position error to load.
-    """
-
-    time_constant_s: float = 0.03
-    obstacle_ticks: float | None = None
-    obstacle_stiffness_load_per_tick: float = 4.0
-    load_per_tick_error: float = 1.5
-    stall_load: float = 1000.0
-    step_s: float = 0.001
-
-
-class _Motor:
-    """One emulated XL430: its control table and state."""
-
-    def __init__(self, motor_id: int, physics: MotorPhysics, initial_position: int) -> None:
-        self.table = bytearray(TABLE_SIZE)
-        self.physics = physics
-        self.initial_position = initial_position
-        self.fault = FaultMode.NONE
-        self.fault_count: int | None = None
-        self._reset_table(motor_id)
-        self.position = float(initial_position)
-        self.velocity_ticks_s = 0.0
-        self.last_t = time.monotonic()
-        self.t0 = self.last_t
-
-    def _reset_table(self, motor_id: int) -> None:
-        for f in XL430_FIELDS:
-            self.put(f.name, f.default)
-        self.put("id", motor_id)
-
-    # -- raw register access --------------------------------------------------------------------------
-    def put(self, name: str, value: int) -> None:
-        f = FIELDS_BY_NAME[name]
-        self.table[f.address : f.address + f.size] = _to_unsigned(int(value), f.size).to_bytes(f.size, "little")
-
-    def get(self, name: str) -> int:
-        f = FIELDS_BY_NAME[name]
-        raw = int.from_bytes(self.table[f.address : f.address + f.size], "little")
-        return _to_signed(raw, f.size) if f.signed else raw
-
-    @property
-    def motor_id(self) -> int:
-        return self.table[7]
-
-    # -- dynamics ---------------------------------------------------------------------------------------
-    def max_velocity_ticks_s(self) -> float:
-        limit = self.get("velocity_limit")
-        profile = self.get("profile_velocity")
-        units = min(limit, profile) if profile > 0 else limit
-        return units * RPM_PER_VELOCITY_UNIT * TICKS_PER_REV / 60.0
-
-    def _target(self, goal: float) -> tuple[float, float]:
-        """Equilibrium position and load for ``goal`` (the object, if any, stops closing)."""
-        ph = self.physics
-        stall = ph.stall_load * self.get("pwm_limit") / PWM_MAX
-        if ph.obstacle_ticks is None or goal <= ph.obstacle_ticks:
-            return goal, 0.0
-        k_m, k_o = ph.load_per_tick_error, ph.obstacle_stiffness_load_per_tick
-        p = (k_m * goal + k_o * ph.obstacle_ticks) / (k_m + k_o)
-        load = k_o * (p - ph.obstacle_ticks)
-        if load > stall:
-            load = stall
-            p = ph.obstacle_ticks + stall / k_o
-        return p, load
-
-    def advance(self, now: float) -> None:
-        dt_total = now - self.last_t
-        if dt_total <= 0:
-            return
-        self.last_t = now
-        torque_on = self.get("torque_enable") == 1
-        if torque_on:
-            goal = float(self.get("goal_position"))
-            target, load = self._target(goal)
-            vmax = self.max_velocity_ticks_s()
-            ph = self.physics
-            n = max(1, min(2000, int(dt_total / ph.step_s)))
-            dt = dt_total / n
-            start = self.position
-            for _ in range(n):
-                v = (target - self.position) / ph.time_constant_s
-                v = max(-vmax, min(vmax, v))
-                self.position += v * dt
-            self.velocity_ticks_s = (self.position - start) / dt_total
-            err = target - self.position
-            present_load = load + ph.load_per_tick_error * err
-            stall = ph.stall_load * self.get("pwm_limit") / PWM_MAX
-            present_load = max(-stall, min(stall, present_load))
-            self.put("goal_pwm", self.get("pwm_limit"))
-            self.put("present_pwm", round(PWM_MAX * present_load / max(ph.stall_load, 1e-9)))
-        else:
-            # back-drivable: the return springs hold the fingers where they are in this model
-            self.velocity_ticks_s = 0.0
-            present_load = 0.0
-            self.put("present_pwm", 0)
-        moving = abs(self.velocity_ticks_s) > self.get("moving_threshold") * RPM_PER_VELOCITY_UNIT * 4096 / 60
-        self.put("moving", 1 if moving else 0)
-        self.put("present_load", round(present_load))
-        self.put("present_velocity", round(self.velocity_ticks_s * 60 / (RPM_PER_VELOCITY_UNIT * TICKS_PER_REV)))
-        self.put("present_position", round(self.position))
-        self.put("position_trajectory", round(self.position))
-        self.put("realtime_tick", int((now - self.t0) * 1000) % 32768)
-
-    def reboot(self) -> None:
-        motor_id = self.motor_id
-        eeprom = bytes(self.table[:64])
-        self._reset_table(motor_id)
-        self.table[:64] = eeprom  # EEPROM survives a reboot
-        self.put("present_position", round(self.position))
 
 
 class XL430Emulator:
@@ -424,9 +67,9 @@ class XL430Emulator:
         initial_position: int = 2048,
         physics: MotorPhysics | None = None,
     ) -> None:
-        self._motors: dict[int, _Motor] = {}
+        self._motors: dict[int, Motor] = {}
         for mid in motor_ids:
-            self._motors[mid] = _Motor(mid, physics or MotorPhysics(), initial_position)
+            self._motors[mid] = Motor(mid, physics or MotorPhysics(), initial_position)
         self._lock = threading.RLock()
         self._master: int | None = None
         self._slave: int | None = None
@@ -493,7 +136,8 @@ class XL430Emulator:
         self.set_fault(FaultMode.NONE)
 
     def set_hardware_error(self, bits: int, motor_id: int | None = None) -> None:
-        """Raise hardware-error bits (e.g. :data:`HW_ERR_OVERLOAD`): the motor drops torque like a real one."""
+        """Raise hardware-error bits (e.g. :data:`~.xl430_control_table.HW_ERR_OVERLOAD`): the motor drops
+        torque like a real one."""
         with self._lock:
             for m in self._select(motor_id):
                 m.put("hardware_error_status", bits)
@@ -533,7 +177,7 @@ class XL430Emulator:
             m.advance(time.monotonic())
             return m.position
 
-    def _select(self, motor_id: int | None) -> list[_Motor]:
+    def _select(self, motor_id: int | None) -> list[Motor]:
         if motor_id is None:
             return list(self._motors.values())
         return [m for m in self._motors.values() if m.motor_id == motor_id]
@@ -601,7 +245,7 @@ class XL430Emulator:
                 out.extend(self._reply(m, error, params))
             return out
 
-    def _reply(self, m: _Motor, error: int, params: bytes) -> list[tuple[bytes, float]]:
+    def _reply(self, m: Motor, error: int, params: bytes) -> list[tuple[bytes, float]]:
         if m.fault != FaultMode.NONE:
             mode = m.fault
             if m.fault_count is not None:
@@ -618,7 +262,7 @@ class XL430Emulator:
         delay_s = m.get("return_delay_time") * 2e-6
         return [(encode_status(m.motor_id, error, params), delay_s)]
 
-    def _execute(self, m: _Motor, packet: Packet) -> tuple[int, bytes]:
+    def _execute(self, m: Motor, packet: Packet) -> tuple[int, bytes]:
         p = packet.params
         if packet.instruction == INST_PING:
             return 0, XL430_MODEL_NUMBER.to_bytes(2, "little") + bytes((m.get("firmware_version"),))
@@ -633,51 +277,11 @@ class XL430Emulator:
             if len(p) < 3:
                 return ERR_DATA_LENGTH, b""
             addr = int.from_bytes(p[0:2], "little")
-            return self._write(m, addr, p[2:]), b""
+            return m.write(addr, p[2:]), b""
         if packet.instruction == INST_REBOOT:
             m.reboot()
             return 0, b""
         return ERR_INSTRUCTION, b""
-
-    def _write(self, m: _Motor, addr: int, data: bytes) -> int:
-        """Apply a write of ``data`` at ``addr``; returns the protocol error number (0 on success)."""
-        end = addr + len(data)
-        if end > TABLE_SIZE:
-            return ERR_ACCESS
-        touched = [f for f in XL430_FIELDS if f.address < end and f.address + f.size > addr]
-        if not touched:
-            return ERR_ACCESS
-        for f in touched:
-            if f.address < addr or f.address + f.size > end:
-                return ERR_DATA_LENGTH  # a partial field
-            if f.access is Access.R:
-                return ERR_ACCESS
-            if f.eeprom and m.get("torque_enable") == 1:
-                return ERR_ACCESS  # EEPROM is locked while torque is on
-        new_values: dict[str, int] = {}
-        for f in touched:
-            raw = int.from_bytes(data[f.address - addr : f.address - addr + f.size], "little")
-            value = _to_signed(raw, f.size) if f.signed else raw
-            if f.minimum is not None and f.maximum is not None and not f.minimum <= value <= f.maximum:
-                return ERR_DATA_RANGE
-            if f.name == "operating_mode" and value not in OPERATING_MODES:
-                return ERR_DATA_RANGE
-            if f.name == "goal_position":
-                mode = m.get("operating_mode")
-                if mode == 3 and not m.get("min_position_limit") <= value <= m.get("max_position_limit"):
-                    return ERR_DATA_LIMIT
-                if mode == 4 and abs(value) > EXTENDED_POSITION_LIMIT:
-                    return ERR_DATA_LIMIT
-            if f.name == "torque_enable" and value == 1 and m.get("hardware_error_status"):
-                return ERR_RESULT_FAIL  # a real XL430 refuses torque until rebooted
-            new_values[f.name] = value
-        for name, value in new_values.items():
-            if name == "operating_mode" and value == 3 and m.get("operating_mode") != 3:
-                # position mode reports one turn: the multi-turn count is dropped as on a real XL430
-                m.position %= TICKS_PER_REV
-                m.put("present_position", round(m.position))
-            m.put(name, value)
-        return 0
 
     def _handle_sync(self, packet: Packet) -> list[tuple[bytes, float]]:
         p = packet.params
@@ -704,7 +308,7 @@ class XL430Emulator:
             dxl_id, data = rest[i], rest[i + 1 : i + step]
             for m in self._motors.values():
                 if m.motor_id == dxl_id:
-                    self._write(m, addr, data)
+                    m.write(addr, data)
         return out
 
 
