@@ -14,6 +14,8 @@ from typing import Any
 
 from farm_core.eval.publish import replace_between
 
+#: the training steps whose held-out chunk error the table shows
+CURVE_STEPS = (500, 1000, 2000, 4000)
 BEGIN = "<!-- ablation:cpu:begin -->"
 END = "<!-- ablation:cpu:end -->"
 
@@ -24,20 +26,25 @@ def _curve(run: Mapping[str, Any], step: int) -> str:
 
 
 def ablation_table(doc: Mapping[str, Any]) -> str:
-    """Markdown: one row per run (its change, time per step, held-out chunk error at 500/1000/2000 steps)
-    and the rollouts of the candidates that were rolled out."""
+    """Markdown: one row per run (its change, time per step, held-out chunk error at 500/1000/2000/4000
+    steps) and the rollouts of the candidates that were rolled out."""
     lines = [
-        "| run | change | s / step | chunk error (cm) at 500 | at 1000 | at 2000 |",
-        "|---|---|---|---|---|---|",
+        "| run | change | s / step | chunk error (cm) at 500 | at 1000 | at 2000 | at 4000 |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in doc["runs"]:
-        cells = [_curve(r, s) for s in (500, 1000, 2000)]
+        cells = [_curve(r, s) for s in CURVE_STEPS]
         lines.append(f"| {r['run']} | {r['change']} | {r['step_s_median']:.2f} | " + " | ".join(cells) + " |")
-    lines += ["", "| rolled out | rollouts | success | failures | chunk latency (s) |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| rolled out | seeds | rollouts | success | failures | chunk latency (s) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, ro in doc.get("rollouts", {}).items():
         fails = ", ".join(f"{k} {v}" for k, v in sorted(ro["failures"].items())) or "—"
         lat = "—" if ro.get("latency_s") is None else f"{ro['latency_s']:.2f}"
-        lines.append(f"| {name} | {ro['n']} | {100 * ro['success_rate']:.0f} % | {fails} | {lat} |")
+        seeds = "—" if ro.get("seed") is None else f"{ro['seed']}+"
+        lines.append(f"| {name} | {seeds} | {ro['n']} | {100 * ro['success_rate']:.0f} % | {fails} | {lat} |")
     lines += ["", f"Timing: {doc['timing']}."]
     return "\n".join(lines)
 

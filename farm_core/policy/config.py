@@ -6,10 +6,11 @@ training and DDIM inference. The variant-specific parts (which image inputs, the
 their component names) come from the dataset's features (:mod:`farm_core.datasets.schema` or the store
 attrs), never from per-variant code.
 
-Three presets exist: ``paper`` (the paper's network, 60,000 steps at batch 64), ``cpu`` (a policy that
-learns its task in under 45 minutes on two CPU cores: a small encoder and U-Net, no random crop, state and
-action components normalised over at least ``norm_min_range``; ``docs/policies.md`` has the ablation that
-chose it) and ``smoke`` (a tiny network that trains in CI minutes on a CPU and proves the plumbing only).
+Three presets exist: ``paper`` (the paper's network, 60,000 steps at batch 64), ``cpu`` (trains in under
+45 minutes on two CPU cores: a small encoder and U-Net, x0 prediction, relative action chunks, no random
+crop, state and action components normalised over at least ``norm_min_range``; ``docs/policies.md`` has
+the ablation that chose it) and ``smoke`` (a tiny network that trains in CI minutes on a CPU and proves the
+plumbing only).
 """
 
 from __future__ import annotations
