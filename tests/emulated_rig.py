@@ -2,7 +2,7 @@
 that plays it.
 
 The episode is recorded by ``farm record`` on a small simulated rig (212x120 wrist camera), in a process
-of its own, so the test process never renders; the scripted expert is cut after two seconds.
+of its own, so the test process never renders; the scripted expert is cut after a few seconds.
 """
 
 from __future__ import annotations

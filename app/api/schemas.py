@@ -58,6 +58,7 @@ class DeviceStatus(BaseModel):
     name: str
     connected: bool
     samples: int
+    error: str | None = Field(default=None, description="the fault its driver reports (a bus failure, a reflex)")
 
 
 class RigStatus(BaseModel):

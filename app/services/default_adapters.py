@@ -2,7 +2,8 @@
 operator ``expert`` and for expert rollouts, ``farm_core.eval`` for rollout records.
 
 * A person's episode (any operator but ``expert``) records the runtime's own rig with the threaded
-  :class:`~farm_core.recording.Recorder` while the person moves the gripper.
+  :class:`~farm_core.recording.Recorder` while the person moves the gripper; on a hardware rig it derives
+  the FEATS force of every tactile frame while recording (a ``farm`` or ``force-aware`` dataset needs it).
 * An ``expert`` episode (simulation only) does what ``farm record --operator expert`` does
   (:class:`sim.recording.ExpertRecording`): the task's world carries the hand-held recording rig, the
   recorder is pumped after every physics step, and the scripted expert drives it until the task ends;
@@ -40,7 +41,8 @@ from app.services.errors import UnavailableError
 from farm_core.errors import FarmError
 from farm_core.eval.episode import EpisodeHook, EpisodeLimits, run_episode
 from farm_core.eval.records import RolloutRecord
-from farm_core.recording import EpisodeMeta, Recorder, RecorderConfig, scan_episodes
+from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderConfig, scan_episodes
+from farm_core.recording.derived import feats_force_stream
 from farm_core.rig import Rig
 from sim.evaluation import evaluate_checkpoint
 from sim.recording import ExpertRecording
@@ -152,7 +154,7 @@ def default_recorder(rig: Rig, request: RecordingRequest, stop: StopSignal) -> R
         if not rig.is_sim:
             raise UnavailableError("operator 'expert' needs the simulated rig; on a real rig a person demonstrates")
         return ExpertEpisode(rig, request, stop)
-    recorder = Recorder(rig, request.episode_dir.parent, RecorderConfig())
+    recorder = Recorder(rig, request.episode_dir.parent, RecorderConfig(), derived=person_derived_streams(rig))
     try:
         recorder.start(
             task=request.task,
@@ -164,6 +166,21 @@ def default_recorder(rig: Rig, request: RecordingRequest, stop: StopSignal) -> R
         recorder.stop()
         raise
     return RecorderEpisode(recorder, request.episode_dir, [recorder.stop])
+
+
+def person_derived_streams(rig: Rig) -> list[DerivedStream]:
+    """The streams derived while a person records a hardware ``rig``: the FEATS force of its tactile frames
+    (with the sensor's own marker reference). An estimator that cannot load leaves the episode without force
+    (logged): the episode is still worth keeping, for the tactile-aware and vision-only variants. On the
+    simulated rig a person's episode is a rehearsal of the hand controls and derives nothing; its datasets
+    come from the scripted expert's episodes, which carry the force."""
+    if rig.tactile is None or rig.is_sim:
+        return []
+    try:
+        return [feats_force_stream(sensor=rig.tactile)]
+    except FarmError as err:
+        log.warning("recording without FEATS force: %s", err)
+        return []
 
 
 def default_operator(rig: Rig, request: RecordingRequest, session: RecorderSession, stop: StopSignal) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from app.services.activities import (
 )
 from app.services.default_adapters import RuntimeAdapters
 from app.services.errors import ConflictError, UnavailableError
+from farm_core.devices.faults import device_fault
 from farm_core.errors import FarmError
 from farm_core.rig import Rig
 
@@ -220,7 +221,12 @@ class RigRuntime:
         devices: dict[str, dict[str, Any]] = {}
         if rig is not None:
             for kind, dev in rig.devices().items():
-                devices[kind] = {"name": dev.name, "connected": dev.connected, "samples": dev.sample_count}
+                devices[kind] = {
+                    "name": dev.name,
+                    "connected": dev.connected,
+                    "samples": dev.sample_count,
+                    "error": device_fault(dev),
+                }
         with self._state_lock:
             rec, ro = self._recording, self._rollouts
             live: dict[str, Any] = {}

@@ -198,3 +198,8 @@ class Device(ABC, Generic[S]):
                 f"(allowed {max_age_s * 1e3:.1f} ms)"
             )
         return sample
+
+    def latest_sample(self) -> S | None:
+        """The newest sample however old, without waiting (None before the first); for status displays."""
+        sample, _ = self._buffer.latest()
+        return sample

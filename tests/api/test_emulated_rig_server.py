@@ -1,5 +1,6 @@
 """``farm serve --rig`` on the emulated rig, over real HTTP: a hardware rig with every device connected, a
-person's episode recorded from the emulated devices, and the emulators gone when the server stops."""
+person's episode recorded from the emulated devices (FEATS force derived while recording, as a ``farm``
+dataset needs), labelled, and the emulators gone when the server stops."""
 
 from __future__ import annotations
 
@@ -58,7 +59,8 @@ def _login(url: str, proc: subprocess.Popen[str], deadline: float) -> str:
 @pytest.fixture(scope="module")
 def served(emulated_source_episode: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServedLab]:
     root = tmp_path_factory.mktemp("emulated-serve")
-    rig = emulated_rig_file(root, emulated_source_episode, max_playback_s=2.0)
+    # the whole source episode, whose grasp begins after about 3 s: a demonstration needs contact
+    rig = emulated_rig_file(root, emulated_source_episode, max_playback_s=10.0)
     port = free_port()
     argv = [sys.executable, "-m", "app.cli.main", "serve", "--rig", str(rig), "--port", str(port)]
     argv += ["--viser-port", str(free_port()), "--data-dir", str(root / "data")]
@@ -92,32 +94,36 @@ def test_the_rig_is_hardware_with_every_device_connected_and_streaming(served: S
     assert body["state"] == "idle", body
     assert body["kind"] == "hardware" and body["is_sim"] is False and body["rig_name"] == "emulated"
     assert set(body["devices"]) == {"camera", "tactile", "pose", "gripper", "arm"}
-    assert all(d["connected"] for d in body["devices"].values()), body["devices"]
+    assert all(d["connected"] and d["error"] is None for d in body["devices"].values()), body["devices"]
     time.sleep(1.0)
     later = served.api.get("/api/v1/rig").json()["devices"]
     assert all(later[k]["samples"] > d["samples"] for k, d in body["devices"].items()), (body["devices"], later)
 
 
-def test_a_persons_episode_records_every_emulated_device(served: ServedLab) -> None:
+def test_a_persons_episode_records_every_emulated_device_with_its_force(served: ServedLab) -> None:
     api = served.api
     session = api.post("/api/v1/sessions", json={"name": "emulated demos", "task": "grape", "operator": "alice"})
     assert session.status_code == 201, session.text
     ep = api.post("/api/v1/episodes", json={"session_id": session.json()["id"], "operator": "alice"})
     assert ep.status_code == 201, ep.text
-    time.sleep(3.0)
+    time.sleep(6.0)  # longer than the played episode: the recording holds its grasp
     saved = api.post(f"/api/v1/episodes/{ep.json()['id']}/save")
     assert saved.status_code == 200, saved.text
     assert saved.json()["status"] == "saved" and saved.json()["path"]
     data = read_episode(saved.json()["path"])
-    for topic in (ch.TOPIC_CAMERA, ch.TOPIC_TACTILE, ch.TOPIC_POSE, ch.TOPIC_GRIPPER, ch.TOPIC_ARM_POSE):
+    topics = (ch.TOPIC_CAMERA, ch.TOPIC_TACTILE, ch.TOPIC_POSE, ch.TOPIC_GRIPPER, ch.TOPIC_ARM_POSE, ch.TOPIC_FORCE)
+    for topic in topics:
         assert data.has(topic), (topic, sorted(data.streams))
+    assert data.meta is not None and data.meta.derived["force"]["estimator"] == "FEATS"
     camera = data.stream(ch.TOPIC_CAMERA)
     assert camera.image(0).shape == (120, 212, 3)
-    rate = (len(camera) - 1) / ((camera.t_ns[-1] - camera.t_ns[0]) * 1e-9)
-    assert 20.0 < rate < 33.0  # the episode's 30 Hz, less a loop restart
+    # it streamed throughout (the playback's rate is test_episode_playback's: a loaded server records less)
+    assert (camera.t_ns[-1] - camera.t_ns[0]) * 1e-9 > 5.0 and np.all(np.diff(camera.t_ns) < 1e9)
     gripper = data.stream(ch.TOPIC_GRIPPER)
     assert np.all(gripper.fields["present_position_ticks"] == 700)  # nobody moved the emulated motor
     assert data.stream(ch.TOPIC_ARM_POSE).fields["position_m"].shape[1] == 3
+    labelled = api.patch(f"/api/v1/episodes/{ep.json()['id']}", json={"success": True})
+    assert labelled.status_code == 200, labelled.text
 
 
 def test_stopping_the_server_stops_its_emulators(served: ServedLab) -> None:
