@@ -34,8 +34,8 @@ def artifacts_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def emulated_source_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A short recorded episode (simulated, 4.5 s: the grasp begins after about 3 s) for the emulated rig's
-    sensors to play."""
+    """A short recorded episode (simulated, 2 s) for the emulated rig's sensors to play; recording it is
+    most of the emulated-rig tests' set-up time (rendering), so it holds no grasp."""
     from tests.emulated_rig import record_source_episode
 
-    return record_source_episode(tmp_path_factory.mktemp("emulated-source"), seconds=4.5)
+    return record_source_episode(tmp_path_factory.mktemp("emulated-source"), seconds=2.0)

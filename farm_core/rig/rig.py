@@ -90,6 +90,12 @@ def build_rig(spec: str | Path | RigConfig) -> Rig:
         if not isinstance(rig, Rig):
             raise ConfigurationError(f"{SIM_RIG_FACTORY} returned {type(rig).__name__}, not a Rig")
         return rig
+    if cfg.emulators is not None:
+        # its devices' connection settings exist only once the emulators run
+        raise ConfigurationError(
+            f"rig '{cfg.name}' runs on emulators: start them first (farm_core.rig.emulated.EmulatedHardware, as "
+            "farm serve, farm doctor and farm record do) and build the rig it gives back (rig_config())"
+        )
     rig = Rig(name=cfg.name)
     for kind, dcfg in cfg.devices.items():
         factory = driver_factory(kind, dcfg.driver)

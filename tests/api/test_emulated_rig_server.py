@@ -59,8 +59,7 @@ def _login(url: str, proc: subprocess.Popen[str], deadline: float) -> str:
 @pytest.fixture(scope="module")
 def served(emulated_source_episode: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServedLab]:
     root = tmp_path_factory.mktemp("emulated-serve")
-    # the whole source episode, whose grasp begins after about 3 s: a demonstration needs contact
-    rig = emulated_rig_file(root, emulated_source_episode, max_playback_s=10.0)
+    rig = emulated_rig_file(root, emulated_source_episode, max_playback_s=10.0)  # the whole source episode
     port = free_port()
     argv = [sys.executable, "-m", "app.cli.main", "serve", "--rig", str(rig), "--port", str(port)]
     argv += ["--viser-port", str(free_port()), "--data-dir", str(root / "data")]
@@ -106,7 +105,7 @@ def test_a_persons_episode_records_every_emulated_device_with_its_force(served: 
     assert session.status_code == 201, session.text
     ep = api.post("/api/v1/episodes", json={"session_id": session.json()["id"], "operator": "alice"})
     assert ep.status_code == 201, ep.text
-    time.sleep(6.0)  # longer than the played episode: the recording holds its grasp
+    time.sleep(6.0)  # longer than the played episode: its playback loops
     saved = api.post(f"/api/v1/episodes/{ep.json()['id']}/save")
     assert saved.status_code == 200, saved.text
     assert saved.json()["status"] == "saved" and saved.json()["path"]

@@ -1,4 +1,6 @@
-"""The emulated rig file and ``farm doctor --rig`` on it: every real driver against its running emulator."""
+"""The emulated rig file, and ``farm doctor`` and ``farm record`` on it: every real driver against its
+running emulator, each command in a process of its own (libfranka's threads outlive the robot object, see
+tests/devices/franky_sim_check.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from farm_core.errors import ConfigurationError
+from farm_core.rig import build_rig
 from farm_core.rig.config import load_rig_config, parse_rig_config
 from farm_core.rig.emulated import EMULATED_DRIVERS, FCI_PORT, emulator_settings
 from tests.emulated_rig import REPO, emulated_rig_file
@@ -23,6 +26,8 @@ def test_emulated_names_the_repositorys_rig_file_with_every_device() -> None:
     assert {k: d.driver for k, d in cfg.devices.items()} == EMULATED_DRIVERS
     settings = emulator_settings(cfg)
     assert settings.episode is None and settings.max_playback_s == 10.0
+    with pytest.raises(ConfigurationError, match="runs on emulators: start them first"):
+        build_rig(cfg)  # its devices have no ports or addresses until the emulators run
 
 
 def test_bad_emulator_tables_are_refused_naming_the_field() -> None:
@@ -51,7 +56,6 @@ def _fci_port_free(host: str) -> bool:
 
 def test_doctor_checks_every_driver_against_its_emulator(emulated_source_episode: Path, tmp_path: Path) -> None:
     rig = emulated_rig_file(tmp_path, emulated_source_episode)
-    # its own process: libfranka's threads outlive the robot object (see tests/devices/franky_sim_check.py)
     argv = [sys.executable, "-m", "app.cli.main", "doctor", "--rig", str(rig), "--timeout", "60", "--json"]
     env = dict(os.environ, MUJOCO_GL="egl", FARM_DATA_DIR=str(tmp_path / "data"))
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
@@ -74,3 +78,20 @@ def test_doctor_checks_every_driver_against_its_emulator(emulated_source_episode
     assert not Path(emulators["gripper_port"]).exists()
     logs = tmp_path / "data" / "emulated" / "logs"
     assert "Connect to the server" in (logs / "franky_sim.log").read_text()
+
+
+def test_record_writes_a_persons_episode_with_force_from_the_emulated_rig(
+    emulated_source_episode: Path, tmp_path: Path
+) -> None:
+    rig = emulated_rig_file(tmp_path, emulated_source_episode, max_playback_s=10.0)
+    out = tmp_path / "episodes"
+    argv = [sys.executable, "-m", "app.cli.main", "record", "--rig", str(rig), "--task", "grape"]
+    argv += ["--operator", "alice", "--seconds", "5", "--out", str(out), "--json"]
+    env = dict(os.environ, MUJOCO_GL="egl", FARM_DATA_DIR=str(tmp_path / "data"))
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["rig"] == "emulated" and summary["n_episodes"] == 1
+    streams = summary["episodes"][0]["streams"]
+    assert {"camera", "tactile", "pose", "gripper", "arm", "force"} <= set(streams), streams
+    assert all(streams[k]["count"] > 0 for k in ("camera", "tactile", "pose", "gripper", "arm", "force"))

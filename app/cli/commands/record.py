@@ -17,10 +17,11 @@ from typing import Any
 
 from app.cli.arguments import int_at_least, positive_float
 from app.cli.output import emit, progress
+from app.services.default_adapters import person_derived_streams
 from farm_core.errors import ConfigurationError
 from farm_core.recording import Recorder, RecorderConfig, scan_episodes
 from farm_core.recording.summary import episode_summary
-from farm_core.rig import build_rig
+from farm_core.rig import Rig, build_rig, load_rig_config
 from sim.recording import ExpertDemoPlan, record_expert_demos, sim_rig_settings
 from sim.tasks.registry import TASK_NAMES
 
@@ -65,8 +66,22 @@ def record_expert(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def record_timed(args: argparse.Namespace) -> dict[str, Any]:
-    """Real-time recording of ``--episodes`` episodes of ``--seconds`` each on any rig."""
-    rig = build_rig(args.rig)
+    """Real-time recording of ``--episodes`` episodes of ``--seconds`` each on any rig (an emulated rig's
+    emulators run while it records)."""
+    cfg = load_rig_config(args.rig)
+    if cfg.emulators is not None:
+        from app.config import Settings
+        from app.services.emulated_rig import start_emulated_hardware
+
+        hardware = start_emulated_hardware(cfg, Settings().resolved_data_dir(), progress)
+        try:
+            return _record_on(build_rig(hardware.rig_config()), args)
+        finally:
+            hardware.stop()
+    return _record_on(build_rig(cfg), args)
+
+
+def _record_on(rig: Rig, args: argparse.Namespace) -> dict[str, Any]:
     rig.connect()
     world = rig.extras.get("world")
     started_rt = False
@@ -74,7 +89,8 @@ def record_timed(args: argparse.Namespace) -> dict[str, Any]:
         world.start_realtime()
         started_rt = True
     kept: list[dict[str, Any]] = []
-    rec = Recorder(rig, args.out, RecorderConfig())
+    derived = [] if args.no_force else person_derived_streams(rig)  # FEATS force on a hardware rig
+    rec = Recorder(rig, args.out, RecorderConfig(), derived=derived)
     try:
         for i in range(args.episodes):
             progress(f"episode {i + 1}/{args.episodes}: recording {args.seconds:.1f} s")
