@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.bench.stream import ViserClient, image_arrivals
+from app.bench.viser_client import ViserClient, image_arrivals
 from app.live import LiveView, LiveViewConfig, RigOnlyRuntime
 from app.live.poses import T_to_wxyz_pos
 from app.live.streams import IMAGE_STREAMS

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import viser
 
-from app.bench.stream import ViserClient
+from app.bench.viser_client import ViserClient
 from app.live.scene import MujocoScene, geom_color
 from sim.world import SimWorld
 from sim.world_config import WorldConfig

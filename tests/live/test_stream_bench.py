@@ -8,6 +8,8 @@ import argparse
 import pytest
 
 from app.bench import stream as stream_bench
+from app.bench import viser_client
+from app.bench.expert_demo import ExpertDemo
 from app.live.streams import IMAGE_STREAMS
 from farm_core.errors import CommunicationError, DeviceError
 from farm_core.force.estimator import feats_device
@@ -79,10 +81,10 @@ def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.Mon
     """A simulation that dies (a render without an OpenGL context, a task error) stops every stream: the
     bench says so instead of reporting zero rates as the view's."""
 
-    def fail(self: stream_bench.ExpertDemo) -> None:
+    def fail(self: ExpertDemo) -> None:
         raise RuntimeError("no OpenGL context")
 
-    monkeypatch.setattr(stream_bench.ExpertDemo, "_demonstrate", fail)
+    monkeypatch.setattr(ExpertDemo, "_demonstrate", fail)
     with pytest.raises(DeviceError, match="demonstration stopped: RuntimeError: no OpenGL context"):
         stream_bench.run(_args(no_feats=True))
 
@@ -90,7 +92,7 @@ def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.Mon
 def test_stream_bench_fails_when_its_client_stops(monkeypatch: pytest.MonkeyPatch) -> None:
     """A websocket client that stops (a frame it cannot read, a closed socket) receives nothing more: the
     bench says so instead of reporting the missing images as the view's."""
-    decode = stream_bench.decode_frame
+    decode = viser_client.decode_frame
     frames = [0]
 
     def fail_after_a_few(frame: bytes) -> list[dict[str, object]]:
@@ -99,6 +101,6 @@ def test_stream_bench_fails_when_its_client_stops(monkeypatch: pytest.MonkeyPatc
             raise ValueError("unreadable frame")
         return decode(frame)
 
-    monkeypatch.setattr(stream_bench, "decode_frame", fail_after_a_few)
+    monkeypatch.setattr(viser_client, "decode_frame", fail_after_a_few)
     with pytest.raises(CommunicationError, match="websocket client stopped during the measurement: ValueError"):
         stream_bench.run(_args(no_feats=True))
