@@ -225,14 +225,23 @@ def test_farm_eval_runs_a_shipped_policy_without_its_dataset(
 
 
 _REAL = list_shipped()
+_REAL_NAMES = {p.name for p in _REAL}
 
 
-@pytest.mark.xfail(
-    not _REAL,
-    strict=False,
-    reason=f"no policy ships yet: {SHIPPED_DIR} is empty until the trained FARM policies are added (issue 26, 4)",
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(
+            n,
+            marks=pytest.mark.xfail(
+                n not in _REAL_NAMES,
+                strict=True,
+                reason=f"{n} does not ship yet: farm reproduce --profile cpu --ship adds it (issue 26, 4)",
+            ),
+        )
+        for n in EXPECTED_NAMES
+    ],
 )
-@pytest.mark.parametrize("name", EXPECTED_NAMES)
 def test_every_shipped_policy_loads_and_predicts_a_chunk(name: str) -> None:
     """The policies in the package itself: each expected one is there, within the size limit, knows its
     task, and predicts a chunk of its configured shape."""
