@@ -44,7 +44,7 @@ ImageU8 = npt.NDArray[np.uint8]
 ForceSource = Literal["gt", "feats"]
 WidthSource = Literal["aruco", "gripper"]
 
-#: the recorder's JPEG qualities (``farm_core.recording.recorder.RecorderConfig`` defaults)
+#: the recorder's JPEG qualities (``farm_core.recording.recorder_config.RecorderConfig`` defaults)
 CAMERA_JPEG_QUALITY = 90
 TACTILE_JPEG_QUALITY = 95
 #: the wrist camera's native size, used when no recording tells otherwise (width, height)
