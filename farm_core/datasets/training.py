@@ -149,14 +149,7 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
         if idx.size and (idx.min() < -n or idx.max() >= n):
             raise IndexError(f"indices out of range for {n} samples")
         idx = np.where(idx < 0, idx + n, idx)
-        if self._index is not None:
-            idx = self._index[idx]
-        ep = self._ep_of_step[idx]
-        start, end = self._starts[ep][:, None], self._ends[ep][:, None]
-        obs_raw = idx[:, None] + np.arange(-(self.obs_horizon - 1), 1, dtype=np.int64)
-        obs_idx = np.clip(obs_raw, start, end - 1)
-        act_raw = idx[:, None] + self.action_offset + np.arange(self.action_horizon, dtype=np.int64)
-        act_idx = np.clip(act_raw, start, end - 1)
+        obs_idx, act_idx, act_pad = self._window_rows(idx)
         out: dict[str, torch.Tensor] = {}
         for name in self.obs_keys:
             values = self._gather(name, obs_idx)
@@ -165,22 +158,30 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
             else:
                 out[name] = torch.from_numpy(values.astype(np.float32, copy=False))
         out[ACTION] = torch.from_numpy(self._gather(ACTION, act_idx).astype(np.float32, copy=False))
-        out["action_is_pad"] = torch.from_numpy((act_raw < start) | (act_raw >= end))
+        out["action_is_pad"] = torch.from_numpy(act_pad)
         return out
 
     def vector_windows(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """``(state (N, obs_horizon, D), action (N, action_horizon, A))`` of every window, as ``get_batch``
         serves them but without the images (for statistics over the training windows)."""
-        idx = np.arange(len(self), dtype=np.int64)
+        obs_idx, act_idx, _ = self._window_rows(np.arange(len(self), dtype=np.int64))
+        state = self._gather(STATE, obs_idx).astype(np.float32, copy=False)
+        return state, self._gather(ACTION, act_idx).astype(np.float32, copy=False)
+
+    def _window_rows(
+        self, idx: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """For sample indices ``idx (N,)`` (non-negative, into this split): the store rows of each window's
+        observations ``(N, obs_horizon)`` and actions ``(N, action_horizon)``, clamped to its episode, and
+        the actions' padding mask."""
         if self._index is not None:
             idx = self._index[idx]
         ep = self._ep_of_step[idx]
         start, end = self._starts[ep][:, None], self._ends[ep][:, None]
-        obs_idx = np.clip(idx[:, None] + np.arange(-(self.obs_horizon - 1), 1, dtype=np.int64), start, end - 1)
+        obs_raw = idx[:, None] + np.arange(-(self.obs_horizon - 1), 1, dtype=np.int64)
         act_raw = idx[:, None] + self.action_offset + np.arange(self.action_horizon, dtype=np.int64)
-        act_idx = np.clip(act_raw, start, end - 1)
-        state = self._gather(STATE, obs_idx).astype(np.float32, copy=False)
-        return state, self._gather(ACTION, act_idx).astype(np.float32, copy=False)
+        pad = (act_raw < start) | (act_raw >= end)
+        return np.clip(obs_raw, start, end - 1), np.clip(act_raw, start, end - 1), pad
 
     def _gather(self, name: str, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
         """``array[idx]`` for an index array of any shape (in memory: one fancy index; on disk: per row)."""

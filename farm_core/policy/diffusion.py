@@ -23,7 +23,7 @@ from farm_core.datasets.schema import ACTION, STATE, Stats
 from farm_core.errors import DataError
 from farm_core.policy.config import PolicyConfig
 from farm_core.policy.normalize import Normalizer
-from farm_core.policy.relative import RELATIVE_ACTION, RELATIVE_STATE, RelativeActions
+from farm_core.policy.relative import RELATIVE_ACTION, RELATIVE_STATE, RelativePositions
 from farm_core.policy.unet import ConditionalUnet1d
 from farm_core.policy.vision import RgbEncoder
 
@@ -59,7 +59,7 @@ class DiffusionPolicy(nn.Module):
         self.stats = dict(stats)
         relative = config.relative_position_actions or config.relative_position_state
         #: positions relative to the current one (None: absolute, the dataset's own)
-        self.relative = RelativeActions(config.state_names, config.action_names) if relative else None
+        self.relative = RelativePositions(config.state_names, config.action_names) if relative else None
         self._action_key = RELATIVE_ACTION if config.relative_position_actions else ACTION
         self._state_key = RELATIVE_STATE if config.relative_position_state else STATE
         for key in {self._action_key, self._state_key} - {ACTION, STATE}:

@@ -9,7 +9,7 @@ inside the policy are the action's ``x, y, z`` components replaced by ``action -
 (last observed) step before normalisation, and added back after sampling.
 
 The offsets' normalisation statistics (:data:`RELATIVE_ACTION`) come from the training windows
-(:func:`relative_action_stats`) and travel with the checkpoint like every other statistic.
+(:func:`relative_stats`) and travel with the checkpoint like every other statistic.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ def position_indices(names: Sequence[str], what: str) -> list[int]:
     return [list(names).index(n) for n in POSITION_NAMES]
 
 
-class RelativeActions:
-    """Absolute <-> relative action chunks for a policy whose state and action both hold x, y, z."""
+class RelativePositions:
+    """Absolute <-> relative positions of action chunks and observed states that both hold x, y, z."""
 
     def __init__(self, state_names: Sequence[str], action_names: Sequence[str]) -> None:
         self.state_idx = position_indices(state_names, "state")
@@ -100,18 +100,12 @@ def _stats(flat: npt.NDArray[np.float64]) -> Stats:
     )
 
 
-def relative_action_stats(source: object, state_names: Sequence[str], action_names: Sequence[str]) -> Stats:
-    """Per-component statistics of the relative action chunks over every window of ``source`` (a
-    :class:`~farm_core.policy.data.WindowSource`; its ``vector_windows()`` is used when it has one)."""
-    return relative_stats(source, state_names, action_names)[RELATIVE_ACTION]
-
-
 def relative_stats(source: object, state_names: Sequence[str], action_names: Sequence[str]) -> dict[str, Stats]:
     """:data:`RELATIVE_ACTION` and :data:`RELATIVE_STATE` statistics over every window of ``source``."""
     state, action = _vector_windows(source)
     if len(state) == 0:
         raise DataError("no windows to compute relative action statistics from")
-    rel = RelativeActions(state_names, action_names)
+    rel = RelativePositions(state_names, action_names)
     s, a = torch.from_numpy(state), torch.from_numpy(action)
     return {
         RELATIVE_ACTION: _stats(rel.to_relative(a, s).numpy().reshape(-1, action.shape[-1])),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,10 +14,10 @@ from farm_core.datasets.schema import ACTION, STATE, variant_schema
 from farm_core.datasets.training import WindowDataset
 from farm_core.errors import ConfigurationError, DataError
 from farm_core.policy.checkpoint import load_policy
-from farm_core.policy.config import policy_config_from_features, train_config_for_preset
+from farm_core.policy.config import PolicyConfig, policy_config_from_features, train_config_for_preset
 from farm_core.policy.data import write_synthetic_dataset
 from farm_core.policy.diffusion import DiffusionPolicy
-from farm_core.policy.relative import RELATIVE_ACTION, RelativeActions, policy_stats, relative_action_stats
+from farm_core.policy.relative import RELATIVE_ACTION, RelativePositions, policy_stats, relative_stats
 from farm_core.policy.train import Trainer
 
 
@@ -28,7 +29,7 @@ def _one_thread() -> Iterator[None]:
     torch.set_num_threads(before)
 
 
-def _small(ds: WindowDataset, **kw: object) -> object:
+def _small(ds: WindowDataset, **kw: Any) -> PolicyConfig:
     return policy_config_from_features(
         "farm",
         ds.features,
@@ -43,7 +44,7 @@ def _small(ds: WindowDataset, **kw: object) -> object:
 
 def test_offsets_are_taken_from_the_last_observed_position_and_undone_exactly() -> None:
     names = variant_schema("farm").features
-    rel = RelativeActions(names[STATE].names, names[ACTION].names)
+    rel = RelativePositions(names[STATE].names, names[ACTION].names)
     state = torch.rand(3, 2, len(names[STATE].names), dtype=torch.float64)
     action = torch.rand(3, 32, len(names[ACTION].names), dtype=torch.float64)
     offsets = rel.to_relative(action, state)
@@ -54,16 +55,16 @@ def test_offsets_are_taken_from_the_last_observed_position_and_undone_exactly() 
     assert torch.equal(offsets[..., others], action[..., others])  # width, force, rotation untouched
     assert torch.allclose(rel.to_absolute(offsets, state), action)
     with pytest.raises(ConfigurationError, match="x, y, z"):
-        RelativeActions(("width",), names[ACTION].names)
+        RelativePositions(("width",), names[ACTION].names)
 
 
 def test_the_statistics_cover_every_windows_offsets(tmp_path: Path) -> None:
     path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=3, steps=20)
     ds = WindowDataset(path, 2, 32, episodes=[0, 2])
     names = ds.features
-    stats = relative_action_stats(ds, names[STATE].names, names[ACTION].names)
+    stats = relative_stats(ds, names[STATE].names, names[ACTION].names)[RELATIVE_ACTION]
     batch = ds.get_batch(list(range(len(ds))))
-    rel = RelativeActions(names[STATE].names, names[ACTION].names).to_relative(batch[ACTION], batch[STATE])
+    rel = RelativePositions(names[STATE].names, names[ACTION].names).to_relative(batch[ACTION], batch[STATE])
     flat = rel.reshape(-1, rel.shape[-1]).double().numpy()
     assert np.allclose(stats.min, flat.min(axis=0), atol=1e-6) and np.allclose(stats.max, flat.max(axis=0), atol=1e-6)
 
@@ -75,7 +76,7 @@ def test_the_statistics_cover_every_windows_offsets(tmp_path: Path) -> None:
         def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
             return ds[i]
 
-    slow = relative_action_stats(Items(), names[STATE].names, names[ACTION].names)
+    slow = relative_stats(Items(), names[STATE].names, names[ACTION].names)[RELATIVE_ACTION]
     assert np.allclose(slow.max, stats.max, atol=1e-6) and np.allclose(slow.mean, stats.mean, atol=1e-6)
     # offsets span far less than the absolute positions (a chunk moves centimetres, the workspace more)
     x = list(names[ACTION].names).index("x")
@@ -87,13 +88,13 @@ def test_a_relative_policy_trains_saves_loads_and_predicts_absolute_targets(tmp_
     ds = WindowDataset(path, 2, 32)
     pcfg = _small(ds)
     with pytest.raises(DataError, match=RELATIVE_ACTION):
-        DiffusionPolicy(pcfg, ds.stats)  # type: ignore[arg-type]
+        DiffusionPolicy(pcfg, ds.stats)
     tcfg = train_config_for_preset("cpu", steps=3, batch_size=4, save_every=3, warmup_steps=1, val_episodes=0)
-    result = Trainer(pcfg, tcfg, ds, tmp_path / "out", device="cpu").run(progress=False)  # type: ignore[arg-type]
+    result = Trainer(pcfg, tcfg, ds, tmp_path / "out", device="cpu").run(progress=False)
     assert result.step == 3
     policy = load_policy(tmp_path / "out")
     assert policy.config.relative_position_actions and RELATIVE_ACTION in policy.stats
-    assert policy.stats[RELATIVE_ACTION] == policy_stats(pcfg, ds)[RELATIVE_ACTION]  # type: ignore[arg-type]
+    assert policy.stats[RELATIVE_ACTION] == policy_stats(pcfg, ds)[RELATIVE_ACTION]
     item = ds[5]
     obs = {n: item[n] for n in (*policy.config.image_features, STATE)}
     chunk = policy.predict_chunk(obs, generator=torch.Generator().manual_seed(0))
@@ -110,9 +111,9 @@ def test_a_relative_state_conditions_on_motion_not_on_where_the_arm_is(tmp_path:
     path = write_synthetic_dataset(tmp_path / "ds", "farm", n_episodes=2, steps=20)
     ds = WindowDataset(path, 2, 32)
     pcfg = _small(ds, relative_position_state=True)
-    policy = DiffusionPolicy(pcfg, policy_stats(pcfg, ds)).eval()  # type: ignore[arg-type]
+    policy = DiffusionPolicy(pcfg, policy_stats(pcfg, ds)).eval()
     batch = ds.get_batch([3, 11])
-    names = list(pcfg.state_names)  # type: ignore[attr-defined]
+    names = list(pcfg.state_names)
     xyz = [names.index(n) for n in "xyz"]
     moved = {k: v.clone() for k, v in batch.items()}
     moved[STATE][..., xyz] += torch.tensor([0.05, -0.03, 0.02])  # the whole window 5 cm elsewhere
