@@ -161,6 +161,14 @@ def evaluate_checkpoint(
         latency_info["latency"] = "measured" if latency_s is None else "given"
         latency_s = chunk_latency_s(s.policy) if latency_s is None else latency_s
         latency_info["latency_s"] = round(latency_s, 4)
+        horizon_s = s.info.n_action_steps * s.ctx.dt_s
+        if latency_s >= horizon_s:
+            log.warning(
+                "inference latency %.2f s is at least the execution horizon %.2f s: every chunk's actions are due "
+                "before it arrives and the arm never moves (is another job using the cores?)",
+                latency_s,
+                horizon_s,
+            )
         plan = RunnerRollouts(task, s.info, adapter, s.ctx.dt_s, max_duration_s, latency_s, s.feats)
         records = run_runner_rollouts(plan, s.policy, rollouts, seed, on_rollout, runner_stats)
         result = evaluation_result(
