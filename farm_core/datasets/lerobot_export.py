@@ -201,18 +201,47 @@ def export_lerobot(dataset: str | Path, out: str | Path, config: ExportConfig | 
     return summary
 
 
-def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict[str, Any]:
-    n = ds.n_steps
+@dataclass(frozen=True)
+class _FrameIndex:
+    """The per-frame bookkeeping columns of an export: where each episode starts and ends in the dataset's
+    frames, and each frame's episode, position in its episode and timestamp (``frame_index / fps``)."""
+
+    starts: npt.NDArray[np.int64]
+    ends: npt.NDArray[np.int64]
+    episode_index: npt.NDArray[np.int64]
+    frame_index: npt.NDArray[np.int64]
+    timestamp: npt.NDArray[np.float32]
+
+    @property
+    def lengths(self) -> npt.NDArray[np.int64]:
+        """Frames per episode."""
+        return self.ends - self.starts
+
+    def bookkeeping(self) -> tuple[tuple[str, npt.NDArray[Any]], ...]:
+        """The columns that carry statistics per episode, in the order they are written."""
+        return (("timestamp", self.timestamp), ("frame_index", self.frame_index), ("episode_index", self.episode_index))
+
+
+def _frame_index(ds: Dataset, fps: float) -> _FrameIndex:
+    """The :class:`_FrameIndex` of ``ds`` at ``fps`` frames per second."""
     starts = ds.episode_starts()
     ends = ds.episode_ends
     lengths = ends - starts
-    episode_index = np.repeat(np.arange(ds.n_episodes, dtype=np.int64), lengths)
     frame_index = np.concatenate([np.arange(int(k), dtype=np.int64) for k in lengths])
-    timestamp = (frame_index / fps).astype(np.float32)
-    task = ds.task or "default"
-    image_keys = [k for k, s in ds.features.items() if s.kind == "image"]
-    vector_keys = [k for k, s in ds.features.items() if s.kind == "vector"]
+    return _FrameIndex(
+        starts=starts,
+        ends=ends,
+        episode_index=np.repeat(np.arange(ds.n_episodes, dtype=np.int64), lengths),
+        frame_index=frame_index,
+        timestamp=(frame_index / fps).astype(np.float32),
+    )
 
+
+def _features_json(
+    ds: Dataset, image_keys: list[str], vector_keys: list[str], fps: float, cfg: ExportConfig
+) -> dict[str, Any]:
+    """``info.json``'s ``features``: images as videos, vectors as float32 with their names, then the
+    bookkeeping scalars."""
     features: dict[str, Any] = {}
     for k in image_keys:
         h, w = ds.features[k].shape[:2]
@@ -228,8 +257,15 @@ def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict
         ("task_index", "int64"),
     ):
         features[k] = _scalar_feature(dt)
+    return features
 
-    # data/chunk-000/file-000.parquet
+
+def _write_data(
+    ds: Dataset, root: Path, vector_keys: list[str], idx: _FrameIndex
+) -> dict[str, npt.NDArray[np.float32]]:
+    """Write ``data/chunk-000/file-000.parquet`` (one row per frame: the vectors and the bookkeeping
+    columns); returns the vectors as float32, loaded once for the per-episode statistics."""
+    n = ds.n_steps
     cols: dict[str, pa.Array] = {}
     vectors: dict[str, npt.NDArray[np.float32]] = {}
     for k in vector_keys:
@@ -237,21 +273,19 @@ def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict
         vectors[k] = v
         d = v.shape[1]
         cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1), type=pa.float32()), d)
-    cols["timestamp"] = pa.array(timestamp, type=pa.float32())
-    cols["frame_index"] = pa.array(frame_index, type=pa.int64())
-    cols["episode_index"] = pa.array(episode_index, type=pa.int64())
+    cols["timestamp"] = pa.array(idx.timestamp, type=pa.float32())
+    cols["frame_index"] = pa.array(idx.frame_index, type=pa.int64())
+    cols["episode_index"] = pa.array(idx.episode_index, type=pa.int64())
     cols["index"] = pa.array(np.arange(n, dtype=np.int64), type=pa.int64())
     cols["task_index"] = pa.array(np.zeros(n, dtype=np.int64), type=pa.int64())
     data_rel = DATA_PATH.format(chunk_index=0, file_index=0)
     (root / data_rel).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(cols), root / data_rel)
+    return vectors
 
-    # videos
-    for k in image_keys:
-        frames = ds.load(k)
-        _write_video(root / VIDEO_PATH.format(video_key=k, chunk_index=0, file_index=0), frames, fps, cfg)
 
-    # meta/tasks.parquet (task text as the pandas index "task", column task_index)
+def _write_tasks(root: Path, task: str) -> None:
+    """Write ``meta/tasks.parquet``: the one task's text as the pandas index ``task``, column ``task_index``."""
     tasks = pa.table({"task_index": pa.array([0], type=pa.int64()), "task": pa.array([task], type=pa.string())})
     tasks = tasks.replace_schema_metadata(
         {b"pandas": _pandas_metadata("task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])}
@@ -259,59 +293,103 @@ def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict
     (root / "meta").mkdir(parents=True, exist_ok=True)
     pq.write_table(tasks, root / "meta" / "tasks.parquet")
 
-    # meta/episodes/chunk-000/file-000.parquet
-    ep_cols: dict[str, Any] = {
-        "episode_index": pa.array(np.arange(ds.n_episodes, dtype=np.int64)),
-        "tasks": pa.array([[task]] * ds.n_episodes, type=pa.list_(pa.string())),
-        "length": pa.array(lengths.astype(np.int64)),
-        "data/chunk_index": pa.array(np.zeros(ds.n_episodes, np.int64)),
-        "data/file_index": pa.array(np.zeros(ds.n_episodes, np.int64)),
-        "dataset_from_index": pa.array(starts.astype(np.int64)),
-        "dataset_to_index": pa.array(ends.astype(np.int64)),
+
+def _episode_index_columns(
+    n_episodes: int, task: str, image_keys: list[str], idx: _FrameIndex, fps: float
+) -> dict[str, Any]:
+    """The episodes table's columns before the statistics: length, task, frame range, and the chunk and
+    file (all 0) and video timestamps each episode is found at."""
+    zeros = np.zeros(n_episodes, np.int64)
+    cols: dict[str, Any] = {
+        "episode_index": pa.array(np.arange(n_episodes, dtype=np.int64)),
+        "tasks": pa.array([[task]] * n_episodes, type=pa.list_(pa.string())),
+        "length": pa.array(idx.lengths.astype(np.int64)),
+        "data/chunk_index": pa.array(zeros),
+        "data/file_index": pa.array(zeros),
+        "dataset_from_index": pa.array(idx.starts.astype(np.int64)),
+        "dataset_to_index": pa.array(idx.ends.astype(np.int64)),
     }
     for k in image_keys:
-        ep_cols[f"videos/{k}/chunk_index"] = pa.array(np.zeros(ds.n_episodes, np.int64))
-        ep_cols[f"videos/{k}/file_index"] = pa.array(np.zeros(ds.n_episodes, np.int64))
-        ep_cols[f"videos/{k}/from_timestamp"] = pa.array((starts / fps).astype(np.float64))
-        ep_cols[f"videos/{k}/to_timestamp"] = pa.array((ends / fps).astype(np.float64))
-    ep_cols["meta/episodes/chunk_index"] = pa.array(np.zeros(ds.n_episodes, np.int64))
-    ep_cols["meta/episodes/file_index"] = pa.array(np.zeros(ds.n_episodes, np.int64))
+        cols[f"videos/{k}/chunk_index"] = pa.array(zeros)
+        cols[f"videos/{k}/file_index"] = pa.array(zeros)
+        cols[f"videos/{k}/from_timestamp"] = pa.array((idx.starts / fps).astype(np.float64))
+        cols[f"videos/{k}/to_timestamp"] = pa.array((idx.ends / fps).astype(np.float64))
+    cols["meta/episodes/chunk_index"] = pa.array(zeros)
+    cols["meta/episodes/file_index"] = pa.array(zeros)
+    return cols
+
+
+def _episode_stats_columns(
+    ds: Dataset,
+    image_keys: list[str],
+    vectors: dict[str, npt.NDArray[np.float32]],
+    idx: _FrameIndex,
+) -> dict[str, Any]:
+    """The episodes table's ``stats/<feature>/<stat>`` columns: min, max, mean, std (flattened float64
+    lists) and count of every vector, image and bookkeeping feature, per episode."""
     per_ep_stats: dict[str, list[dict[str, Any]]] = {}
     for e in range(ds.n_episodes):
-        s, t = int(starts[e]), int(ends[e])
-        for k in vector_keys:
-            per_ep_stats.setdefault(k, []).append(_vector_stats(vectors[k][s:t]))
+        s, t = int(idx.starts[e]), int(idx.ends[e])
+        for k, v in vectors.items():
+            per_ep_stats.setdefault(k, []).append(_vector_stats(v[s:t]))
         for k in image_keys:
             per_ep_stats.setdefault(k, []).append(_image_stats(np.asarray(ds.array(k)[s:t])))
-        for k, arr in (("timestamp", timestamp), ("frame_index", frame_index), ("episode_index", episode_index)):
+        for k, arr in idx.bookkeeping():
             per_ep_stats.setdefault(k, []).append(_vector_stats(arr[s:t].reshape(-1, 1)))
+    cols: dict[str, Any] = {}
     for k, rows in per_ep_stats.items():
         for stat in ("min", "max", "mean", "std", "count"):
             vals = [r[stat] for r in rows]
             if stat == "count":
-                ep_cols[f"stats/{k}/{stat}"] = pa.array(vals, type=pa.list_(pa.int64()))
+                cols[f"stats/{k}/{stat}"] = pa.array(vals, type=pa.list_(pa.int64()))
             else:
                 flat = [np.asarray(v, dtype=np.float64).reshape(-1).tolist() for v in vals]
-                ep_cols[f"stats/{k}/{stat}"] = pa.array(flat, type=pa.list_(pa.float64()))
+                cols[f"stats/{k}/{stat}"] = pa.array(flat, type=pa.list_(pa.float64()))
+    return cols
+
+
+def _write_episodes(
+    ds: Dataset,
+    root: Path,
+    task: str,
+    image_keys: list[str],
+    vectors: dict[str, npt.NDArray[np.float32]],
+    idx: _FrameIndex,
+    fps: float,
+) -> None:
+    """Write ``meta/episodes/chunk-000/file-000.parquet``: one row per episode, its index columns then its
+    statistics."""
+    ep_cols = _episode_index_columns(ds.n_episodes, task, image_keys, idx, fps)
+    ep_cols.update(_episode_stats_columns(ds, image_keys, vectors, idx))
     ep_rel = EPISODES_PATH.format(chunk_index=0, file_index=0)
     (root / ep_rel).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(ep_cols), root / ep_rel)
 
-    # meta/stats.json (whole dataset; images per channel as (3, 1, 1))
+
+def _write_stats(ds: Dataset, root: Path, keys: list[str], idx: _FrameIndex) -> None:
+    """Write ``meta/stats.json``: the whole dataset's statistics (images per channel as (3, 1, 1)), the
+    features' from the store, the bookkeeping columns' computed here."""
+    n = ds.n_steps
     stats: dict[str, Any] = {}
-    for k in image_keys + vector_keys:
+    for k in keys:
         stats[k] = _stats_json(ds.features[k].kind, ds.stats[k], n)
-    for k, arr in (("timestamp", timestamp), ("frame_index", frame_index), ("episode_index", episode_index)):
+    for k, arr in idx.bookkeeping():
         stats[k] = _vector_stats(arr.reshape(-1, 1))
     stats["index"] = _vector_stats(np.arange(n).reshape(-1, 1))
     stats["task_index"] = _vector_stats(np.zeros((n, 1)))
     (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
 
+
+def _write_info(
+    ds: Dataset, root: Path, task: str, features: dict[str, Any], has_videos: bool, fps: float, cfg: ExportConfig
+) -> None:
+    """Write ``meta/info.json``: version, totals, path templates, features, and FARM's own provenance
+    under ``farm``."""
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": cfg.robot_type,
         "total_episodes": int(ds.n_episodes),
-        "total_frames": int(n),
+        "total_frames": int(ds.n_steps),
         "total_tasks": 1,
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILES_SIZE_MB,
@@ -319,15 +397,33 @@ def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict
         "fps": fps,
         "splits": {"train": f"0:{ds.n_episodes}"},
         "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH if image_keys else None,
+        "video_path": VIDEO_PATH if has_videos else None,
         "features": features,
         "farm": {"variant": ds.variant, "task": task, "sync": ds.sync, "source_dataset": str(ds.path)},
     }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+
+
+def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict[str, Any]:
+    """Write every file of the export of ``ds`` under ``root`` (data, videos, tasks, episodes, stats, info);
+    returns the summary without its ``path``."""
+    idx = _frame_index(ds, fps)
+    task = ds.task or "default"
+    image_keys = [k for k, s in ds.features.items() if s.kind == "image"]
+    vector_keys = [k for k, s in ds.features.items() if s.kind == "vector"]
+    features = _features_json(ds, image_keys, vector_keys, fps, cfg)
+    vectors = _write_data(ds, root, vector_keys, idx)
+    for k in image_keys:
+        frames = ds.load(k)
+        _write_video(root / VIDEO_PATH.format(video_key=k, chunk_index=0, file_index=0), frames, fps, cfg)
+    _write_tasks(root, task)
+    _write_episodes(ds, root, task, image_keys, vectors, idx, fps)
+    _write_stats(ds, root, image_keys + vector_keys, idx)
+    _write_info(ds, root, task, features, bool(image_keys), fps, cfg)
     return {
         "codebase_version": CODEBASE_VERSION,
         "episodes": int(ds.n_episodes),
-        "frames": int(n),
+        "frames": int(ds.n_steps),
         "fps": fps,
         "videos": image_keys,
         "variant": ds.variant,
