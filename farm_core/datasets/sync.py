@@ -172,33 +172,26 @@ def _width_stream(ep: EpisodeData, cfg: SyncConfig) -> tuple[IntArray, FloatArra
     return grip.t_ns, grip.fields["width_m"], "gripper"
 
 
-def synchronize(ep: EpisodeData, cfg: SyncConfig | None = None, need_camera: bool = True) -> SyncedEpisode:
-    """Synchronise ``ep`` to its tactile frames (see the module docstring); raises :class:`DataError` when a
-    needed stream is missing or too much of the episode cannot be synchronised."""
-    cfg = cfg or SyncConfig()
-    tac = ep.stream(ch.TOPIC_TACTILE)
-    ref = tac.t_ns
-    n = ref.shape[0]
-    tol_ns = round(cfg.image_tolerance_s * 1e9)
-    gap_ns = round(cfg.interp_max_gap_s * 1e9)
-    valid = np.ones(n, bool)
-    reasons: dict[str, int] = {}
+class _Matches:
+    """Which reference steps every stream could be matched at: ``valid`` (all of them) and, per stream, how
+    many steps it could not be matched at (the report's ``unmatched``)."""
 
-    cam_idx: IntArray | None = None
-    if need_camera:
-        cam = ep.stream(ch.TOPIC_CAMERA)
-        cam_idx, ok = nearest_indices(ref, cam.t_ns, tol_ns)
-        reasons["camera"] = int((~ok).sum())
-        valid &= ok
+    def __init__(self, n: int) -> None:
+        self.valid = np.ones(n, bool)
+        self.unmatched: dict[str, int] = {}
 
-    force_stream, force_src = _force_stream(ep, cfg)
-    grid: npt.NDArray[np.float32] | None = None
-    if force_stream is not None:
-        fidx, ok = nearest_indices(ref, force_stream.t_ns, tol_ns // 4)
-        reasons["force"] = int((~ok).sum())
-        valid &= ok
-        grid = force_stream.fields["grid"][fidx].astype(np.float32)
+    def add(self, stream: str, ok: npt.NDArray[np.bool_]) -> None:
+        """Record that ``stream`` matched the steps where ``ok``; the others are no longer valid."""
+        self.unmatched[stream] = int((~ok).sum())
+        self.valid &= ok
 
+
+def _pose_at(
+    ep: EpisodeData, cfg: SyncConfig, ref: IntArray, gap_ns: int, tol_ns: int
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Position (T, 3) and rotation (T, 3, 3) interpolated from the tracked pose samples at ``ref``, in the
+    robot base when ``T_base_tracker`` is set, and where the bracketing samples allow it; raises
+    :class:`DataError` when the tracker never saw the gripper."""
     pose = ep.stream(ch.TOPIC_POSE)
     tracked = np.ones(len(pose), bool)
     status = ep.streams.get(ch.TOPIC_POSE_STATUS)
@@ -208,37 +201,38 @@ def synchronize(ep: EpisodeData, cfg: SyncConfig | None = None, need_camera: boo
         raise DataError(f"episode {ep.path}: the pose tracker never saw the gripper")
     pt = pose.t_ns[tracked]
     ok = _bracket_ok(ref, pt, gap_ns, tol_ns)
-    reasons["pose"] = int((~ok).sum())
-    valid &= ok
     position = interpolate_linear(ref, pt, pose.fields["position_m"][tracked])
     rotation = interpolate_rotation(ref, pt, pose.fields["rotation"][tracked])
     if cfg.T_base_tracker is not None:
         T = np.asarray(cfg.T_base_tracker, dtype=np.float64).reshape(4, 4)
         position = position @ T[:3, :3].T + T[:3, 3]
         rotation = np.einsum("ij,njk->nik", T[:3, :3], rotation)
+    return position, rotation, ok
 
-    wt, wv, width_src = _width_stream(ep, cfg)
-    ok = _bracket_ok(ref, wt, gap_ns, tol_ns)
-    reasons["width"] = int((~ok).sum())
-    valid &= ok
-    width = interpolate_linear(ref, wt, wv.reshape(-1, 1))[:, 0]
 
-    invalid_fraction = 1.0 - float(valid.mean()) if n else 1.0
+def _check_synchronised(ep: EpisodeData, matches: _Matches, cfg: SyncConfig) -> None:
+    """Raise :class:`DataError` when the episode has no tactile steps or more than ``max_invalid_fraction``
+    of them could not be matched."""
+    n = matches.valid.shape[0]
+    invalid_fraction = 1.0 - float(matches.valid.mean()) if n else 1.0
     if n == 0 or invalid_fraction > cfg.max_invalid_fraction:
         raise DataError(
             f"episode {ep.path}: {invalid_fraction:.0%} of the tactile steps cannot be synchronised "
-            f"(unmatched per stream: {reasons}); allowed {cfg.max_invalid_fraction:.0%}. Check the streams "
-            "or loosen SyncConfig tolerances"
+            f"(unmatched per stream: {matches.unmatched}); allowed {cfg.max_invalid_fraction:.0%}. Check the "
+            "streams or loosen SyncConfig tolerances"
         )
-    keep = np.flatnonzero(valid)
-    force_z = grid[:, 2].reshape(n, -1).sum(axis=1).astype(np.float64) if grid is not None else None
 
-    # trimming: idle start and the tail after the last contact
-    start_i, end_i = 0, keep.size
-    contact = np.abs(force_z[keep]) > cfg.contact_threshold_n if force_z is not None else np.zeros(keep.size, bool)
-    if cfg.trim_idle and keep.size:
-        t_keep = ref[keep]
-        moved = np.linalg.norm(position[keep] - position[keep[0]], axis=1) > cfg.idle_motion_m
+
+def _trim(
+    cfg: SyncConfig, t_keep: IntArray, position: FloatArray, force_z: FloatArray | None
+) -> tuple[int, int, npt.NDArray[np.bool_]]:
+    """``(start, end, contact)`` over the kept steps (times ``t_keep``, positions ``position``): the idle start
+    cut ``start_margin_s`` before the first motion or contact, the end ``end_margin_s`` after the last
+    contact (nothing cut without ``trim_idle``), and where the steps are in contact."""
+    start_i, end_i = 0, t_keep.size
+    contact = np.abs(force_z) > cfg.contact_threshold_n if force_z is not None else np.zeros(t_keep.size, bool)
+    if cfg.trim_idle and t_keep.size:
+        moved = np.linalg.norm(position - position[0], axis=1) > cfg.idle_motion_m
         active = moved | contact
         if active.any():
             first = int(np.argmax(active))
@@ -248,6 +242,39 @@ def synchronize(ep: EpisodeData, cfg: SyncConfig | None = None, need_camera: boo
             last = int(np.flatnonzero(contact)[-1])
             end_t = t_keep[last] + round(cfg.end_margin_s * 1e9)
             end_i = int(np.searchsorted(t_keep, end_t, side="right"))
+    return start_i, end_i, contact
+
+
+def synchronize(ep: EpisodeData, cfg: SyncConfig | None = None, need_camera: bool = True) -> SyncedEpisode:
+    """Synchronise ``ep`` to its tactile frames (see the module docstring); raises :class:`DataError` when a
+    needed stream is missing or too much of the episode cannot be synchronised."""
+    cfg = cfg or SyncConfig()
+    ref = ep.stream(ch.TOPIC_TACTILE).t_ns
+    n = ref.shape[0]
+    tol_ns = round(cfg.image_tolerance_s * 1e9)
+    gap_ns = round(cfg.interp_max_gap_s * 1e9)
+    matches = _Matches(n)
+
+    cam_idx: IntArray | None = None
+    if need_camera:
+        cam_idx, ok = nearest_indices(ref, ep.stream(ch.TOPIC_CAMERA).t_ns, tol_ns)
+        matches.add("camera", ok)
+    force_stream, force_src = _force_stream(ep, cfg)
+    grid: npt.NDArray[np.float32] | None = None
+    if force_stream is not None:
+        fidx, ok = nearest_indices(ref, force_stream.t_ns, tol_ns // 4)
+        matches.add("force", ok)
+        grid = force_stream.fields["grid"][fidx].astype(np.float32)
+    position, rotation, ok = _pose_at(ep, cfg, ref, gap_ns, tol_ns)
+    matches.add("pose", ok)
+    wt, wv, width_src = _width_stream(ep, cfg)
+    matches.add("width", _bracket_ok(ref, wt, gap_ns, tol_ns))
+    width = interpolate_linear(ref, wt, wv.reshape(-1, 1))[:, 0]
+    _check_synchronised(ep, matches, cfg)
+
+    keep = np.flatnonzero(matches.valid)
+    force_z = grid[:, 2].reshape(n, -1).sum(axis=1).astype(np.float64) if grid is not None else None
+    start_i, end_i, contact = _trim(cfg, ref[keep], position[keep], force_z[keep] if force_z is not None else None)
     sel = keep[start_i:end_i][:: cfg.subsample]
     if sel.size < 2:
         raise DataError(
@@ -257,7 +284,7 @@ def synchronize(ep: EpisodeData, cfg: SyncConfig | None = None, need_camera: boo
     rot = rotation[sel]
     report = {
         "raw_steps": int(n),
-        "unmatched": reasons,
+        "unmatched": matches.unmatched,
         "dropped_invalid": int(n - keep.size),
         "trimmed_start": int(start_i),
         "trimmed_end": int(keep.size - end_i),
