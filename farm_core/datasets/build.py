@@ -186,6 +186,65 @@ def select_episodes(
     return use, skipped
 
 
+def _one_task(use: list[tuple[Path, EpisodeMeta]]) -> str:
+    """The one task of the episodes in ``use``; raises :class:`DataError` when they are of several."""
+    tasks = sorted({m.task for _, m in use})
+    if len(tasks) != 1:
+        by_task = {t: [f.name for f, m in use if m.task == t] for t in tasks}
+        raise DataError(
+            f"episodes of different tasks {by_task} cannot form one dataset: build one dataset per task "
+            "(pass a folder, or a list of episode folders, of one task)"
+        )
+    return tasks[0]
+
+
+def _dataset_features(variant: Variant, image_size: int) -> dict[str, FeatureSpec]:
+    """The features of ``variant``'s schema, with its images ``image_size`` pixels square."""
+    features = dict(variant_schema(variant).features)
+    if image_size != IMAGE_SIZE:
+        for name, spec in list(features.items()):
+            if spec.kind == "image":
+                features[name] = FeatureSpec(name, "image", (image_size, image_size, 3))
+    return features
+
+
+def _check_force(ep: EpisodeData, folder: Path, variant: Variant, sync_cfg: SyncConfig) -> None:
+    """Raise :class:`DataError` when ``variant`` needs force and episode ``ep`` has no stream of it that
+    ``sync_cfg.force_source`` accepts."""
+    has_force = ep.has(ch.TOPIC_FORCE) or (sync_cfg.force_source != "feats" and ep.has(ch.TOPIC_FORCE_GT))
+    if variant in FORCE_VARIANTS and not has_force:
+        raise DataError(
+            f"variant {variant} needs force, but episode {folder} has no force stream ({ch.TOPIC_FORCE}"
+            f"{'' if sync_cfg.force_source == 'feats' else ' or ' + ch.TOPIC_FORCE_GT}): record with the "
+            "FEATS estimator or choose the tactile-aware or vision-only variant"
+        )
+
+
+def _append_episode(
+    writer: DatasetWriter, folder: Path, meta: EpisodeMeta, variant: Variant, cfg: BuildConfig
+) -> dict[str, Any]:
+    """Read, synchronise and append the episode in ``folder`` to ``writer``, its provenance with it; returns
+    the episode's report (steps written, the synchronisation's report, the streams used)."""
+    ep = read_episode(folder)
+    _check_force(ep, folder, variant, cfg.sync)
+    synced = synchronize(ep, cfg.sync, need_camera=True)
+    feats = episode_features(ep, synced, variant, cfg)
+    n = writer.append_episode(
+        feats,
+        source={
+            "episode_id": meta.episode_id,
+            "path": str(folder.resolve()),
+            "status": meta.status,
+            "operator": meta.operator,
+            "steps": len(synced),
+            "sources": synced.sources,
+            # what computed the recorded force and width (the estimator's weights and digests)
+            "derived": meta.derived,
+        },
+    )
+    return {"episode": meta.episode_id, "steps": n, **synced.report, "sources": synced.sources}
+
+
 def build_dataset(
     variant: str,
     episodes: str | Path | Sequence[str | Path],
@@ -201,60 +260,22 @@ def build_dataset(
     if cfg.image_size < 8:
         raise ConfigurationError("BuildConfig.image_size must be >= 8")
     use, skipped = select_episodes(episodes, cfg)
-    tasks = sorted({m.task for _, m in use})
-    if len(tasks) != 1:
-        by_task = {t: [f.name for f, m in use if m.task == t] for t in tasks}
-        raise DataError(
-            f"episodes of different tasks {by_task} cannot form one dataset: build one dataset per task "
-            "(pass a folder, or a list of episode folders, of one task)"
-        )
-    task = tasks[0]
-    schema = variant_schema(v)
-    features = dict(schema.features)
-    if cfg.image_size != IMAGE_SIZE:
-        for name, spec in list(features.items()):
-            if spec.kind == "image":
-                features[name] = FeatureSpec(name, "image", (cfg.image_size, cfg.image_size, 3))
-    sync_cfg = cfg.sync
+    task = _one_task(use)
     # a failing episode aborts the build: the temporary store is removed and nothing is published
-    need_force = v in FORCE_VARIANTS
     reports: list[dict[str, Any]] = []
     with DatasetWriter(
         out,
         v,
-        features,
+        _dataset_features(v, cfg.image_size),
         task=task,
-        sync=sync_cfg.to_dict(),
+        sync=cfg.sync.to_dict(),
         overwrite=cfg.overwrite,
         extra_attrs={"build": {k: val for k, val in cfg.to_dict().items() if k != "sync"}},
     ) as writer:
         for i, (folder, meta) in enumerate(use):
             if progress:
                 progress(f"[{i + 1}/{len(use)}] {folder.name}: reading and synchronising")
-            ep = read_episode(folder)
-            has_force = ep.has(ch.TOPIC_FORCE) or (sync_cfg.force_source != "feats" and ep.has(ch.TOPIC_FORCE_GT))
-            if need_force and not has_force:
-                raise DataError(
-                    f"variant {v} needs force, but episode {folder} has no force stream ({ch.TOPIC_FORCE}"
-                    f"{'' if sync_cfg.force_source == 'feats' else ' or ' + ch.TOPIC_FORCE_GT}): record with the "
-                    "FEATS estimator or choose the tactile-aware or vision-only variant"
-                )
-            synced = synchronize(ep, sync_cfg, need_camera=True)
-            feats = episode_features(ep, synced, v, cfg)
-            n = writer.append_episode(
-                feats,
-                source={
-                    "episode_id": meta.episode_id,
-                    "path": str(folder.resolve()),
-                    "status": meta.status,
-                    "operator": meta.operator,
-                    "steps": len(synced),
-                    "sources": synced.sources,
-                    # what computed the recorded force and width (the estimator's weights and digests)
-                    "derived": meta.derived,
-                },
-            )
-            reports.append({"episode": meta.episode_id, "steps": n, **synced.report, "sources": synced.sources})
+            reports.append(_append_episode(writer, folder, meta, v, cfg))
             if on_episode:
                 on_episode(i + 1, len(use))
         path = writer.close()
