@@ -101,6 +101,98 @@ def init_weights(model: FeatsUNet, norm: ForceNormalization) -> None:
         model.head.weight.zero_()
 
 
+class _ReplayBuffer:
+    """The last ``size`` drawn samples, which the batches reuse so that drawing does not dominate the step
+    time; ``drawn`` counts every sample drawn so far."""
+
+    def __init__(self, size: int) -> None:
+        self.images = np.zeros((size, 240, 320, 3), np.uint8)
+        self.grids = np.zeros((size, 3, 24, 32), np.float32)
+        self.size = size
+        self.filled = 0
+        self.write = 0
+        self.drawn = 0
+
+    def next_batch(
+        self, draw: DrawFn, cfg: TrainConfig, rng: np.random.Generator
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
+        """A batch of ``cfg.batch_size``: ``cfg.fresh_per_step`` newly drawn samples (a whole batch while the
+        buffer holds less than one, none once ``size`` were drawn), the rest replayed from the buffer."""
+        n_fresh = cfg.fresh_per_step if self.drawn < self.size else 0
+        if self.filled < cfg.batch_size:
+            n_fresh = cfg.batch_size
+        imgs, grids = draw(n_fresh) if n_fresh else (self.images[:0], self.grids[:0])
+        self.drawn += len(imgs)
+        for i in range(len(imgs)):
+            self.images[self.write], self.grids[self.write] = imgs[i], grids[i]
+            self.write = (self.write + 1) % self.size
+            self.filled = min(self.filled + 1, self.size)
+        n_old = cfg.batch_size - len(imgs)
+        if n_old <= 0:
+            return imgs, grids.astype(np.float32)
+        idx = rng.integers(0, self.filled, n_old)
+        return np.concatenate([imgs, self.images[idx]]), np.concatenate([grids.astype(np.float32), self.grids[idx]])
+
+
+class _Schedule:
+    """The learning rate of each step: linear warm-up over ``warmup_steps``, then cosine decay to 2% of
+    ``lr`` over the larger of the step and the time fraction of the run (started at construction)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.t0 = time.monotonic()
+
+    def elapsed_s(self) -> float:
+        """Seconds since the run started."""
+        return time.monotonic() - self.t0
+
+    def out_of_time(self, step: int) -> bool:
+        """Whether the run is past ``time_limit_s`` (never during the warm-up)."""
+        limit = self.cfg.time_limit_s
+        return limit is not None and self.elapsed_s() > limit and step > self.cfg.warmup_steps
+
+    def fraction(self, step: int) -> float:
+        """Fraction of the run done: by steps, or by time when a time limit comes first."""
+        frac = step / max(1, self.cfg.steps)
+        if self.cfg.time_limit_s is not None:
+            frac = max(frac, self.elapsed_s() / self.cfg.time_limit_s)
+        return min(1.0, frac)
+
+    def lr(self, step: int) -> float:
+        """The learning rate of ``step``."""
+        cfg = self.cfg
+        if step < cfg.warmup_steps:
+            return cfg.lr * (step + 1) / cfg.warmup_steps
+        return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * self.fraction(step))))
+
+
+def _channel_weights(cfg: TrainConfig) -> torch.Tensor:
+    """``cfg.channel_weights`` as a tensor; raises ValueError unless they are 3 non-negative numbers, not
+    all 0."""
+    channel_w = torch.tensor(cfg.channel_weights, dtype=torch.float32)
+    if channel_w.shape != (3,) or bool((channel_w < 0).any()) or not bool((channel_w > 0).any()):
+        raise ValueError(f"channel_weights must be 3 non-negative numbers, not all 0, got {cfg.channel_weights}")
+    return channel_w
+
+
+def _loss(
+    out: torch.Tensor, target: torch.Tensor, norm: ForceNormalization, channel_w: torch.Tensor, cfg: TrainConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(loss, grid term, predicted totals)`` of the network output ``out`` (normalised) against the
+    ``target`` grids (N per cell): ``grid_weight`` times the channel-weighted MSE of the normalised grids plus
+    ``total_weight`` times the channel-weighted squared error of the totals in units of ``total_scale_n``."""
+    loss_grid = torch.mean(torch.mean((out - norm.normalize(target)) ** 2, dim=(0, 2, 3)) * channel_w)
+    pred_tot = norm.unnormalize(out).sum(dim=(2, 3))
+    loss_tot = torch.mean(((pred_tot - target.sum(dim=(2, 3))) / cfg.total_scale_n) ** 2 * channel_w)
+    return cfg.grid_weight * loss_grid + cfg.total_weight * loss_tot, loss_grid, pred_tot
+
+
+def _as_input(images: npt.NDArray[np.uint8]) -> torch.Tensor:
+    """Images N x H x W x 3 uint8 as the network's input: N x 3 x H x W in [0, 1], channels last."""
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def train_feats(
     draw: DrawFn,
     norm: ForceNormalization,
@@ -125,80 +217,41 @@ def train_feats(
     model = model.train().to(memory_format=torch.channels_last)
     net: nn.Module = WindowedFeatsUNet(model, *window) if window is not None else model
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    channel_w = torch.tensor(cfg.channel_weights, dtype=torch.float32)
-    if channel_w.shape != (3,) or bool((channel_w < 0).any()) or not bool((channel_w > 0).any()):
-        raise ValueError(f"channel_weights must be 3 non-negative numbers, not all 0, got {cfg.channel_weights}")
-
-    def progress_fraction(step: int) -> float:
-        """Fraction of the run done: by steps, or by time when a time limit comes first."""
-        frac = step / max(1, cfg.steps)
-        if cfg.time_limit_s is not None:
-            frac = max(frac, (time.monotonic() - t0) / cfg.time_limit_s)
-        return min(1.0, frac)
-
-    def lr_at(step: int) -> float:
-        if step < cfg.warmup_steps:
-            return cfg.lr * (step + 1) / cfg.warmup_steps
-        t = progress_fraction(step)
-        return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * t)))
-
-    buf_img = np.zeros((cfg.buffer_size, 240, 320, 3), np.uint8)
-    buf_grid = np.zeros((cfg.buffer_size, 3, 24, 32), np.float32)
-    filled = 0
-    write = 0
-    drawn = 0
-    t0 = time.monotonic()
+    channel_w = _channel_weights(cfg)
+    buffer = _ReplayBuffer(cfg.buffer_size)
+    schedule = _Schedule(cfg)
     losses: list[float] = []
     running = 0.0
-    step = 0
     for step in range(cfg.steps):
-        if cfg.time_limit_s is not None and time.monotonic() - t0 > cfg.time_limit_s and step > cfg.warmup_steps:
+        if schedule.out_of_time(step):
             break
-        n_fresh = cfg.fresh_per_step if drawn < cfg.buffer_size else 0
-        if filled < cfg.batch_size:
-            n_fresh = cfg.batch_size
-        imgs, grids = draw(n_fresh) if n_fresh else (buf_img[:0], buf_grid[:0])
-        drawn += len(imgs)
-        for i in range(len(imgs)):
-            buf_img[write], buf_grid[write] = imgs[i], grids[i]
-            write = (write + 1) % cfg.buffer_size
-            filled = min(filled + 1, cfg.buffer_size)
-        n_old = cfg.batch_size - len(imgs)
-        idx = rng.integers(0, filled, n_old) if n_old > 0 else np.zeros(0, int)
-        bi = np.concatenate([imgs, buf_img[idx]]) if n_old > 0 else imgs
-        bg = np.concatenate([grids.astype(np.float32), buf_grid[idx]]) if n_old > 0 else grids.astype(np.float32)
-        x = torch.from_numpy(bi).permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
-        target = torch.from_numpy(bg)
+        images, grids = buffer.next_batch(draw, cfg, rng)
+        target = torch.from_numpy(grids)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step)
-        out = net(x)
-        loss_grid = torch.mean(torch.mean((out - norm.normalize(target)) ** 2, dim=(0, 2, 3)) * channel_w)
-        pred_tot = norm.unnormalize(out).sum(dim=(2, 3))
-        loss_tot = torch.mean(((pred_tot - target.sum(dim=(2, 3))) / cfg.total_scale_n) ** 2 * channel_w)
-        loss = cfg.grid_weight * loss_grid + cfg.total_weight * loss_tot
+            g["lr"] = schedule.lr(step)
+        loss, loss_grid, pred_tot = _loss(net(_as_input(images)), target, norm, channel_w, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         losses.append(loss.item())
         running = 0.95 * running + 0.05 * losses[-1] if step else losses[-1]
         if progress is not None and (step % cfg.log_every == 0 or step == cfg.steps - 1):
+            fz_err = pred_tot.detach()[:, 2] - target[:, 2].sum(dim=(1, 2))
             progress(
                 {
                     "step": step,
                     "loss": running,
                     "loss_grid": loss_grid.item(),
-                    "fz_rmse_n": float(
-                        torch.sqrt(torch.mean((pred_tot.detach()[:, 2] - target[:, 2].sum(dim=(1, 2))) ** 2))
-                    ),
-                    "lr": lr_at(step),
-                    "elapsed_s": time.monotonic() - t0,
+                    "fz_rmse_n": float(torch.sqrt(torch.mean(fz_err**2))),
+                    "lr": schedule.lr(step),
+                    "elapsed_s": schedule.elapsed_s(),
                 }
             )
     history = {
         "steps_done": len(losses),
-        "samples_drawn": drawn,
+        "samples_drawn": buffer.drawn,
         "final_loss": float(np.mean(losses[-20:])) if losses else float("nan"),
-        "train_seconds": time.monotonic() - t0,
+        "train_seconds": schedule.elapsed_s(),
         "config": asdict(cfg),
         "windowed": window is not None,
     }
