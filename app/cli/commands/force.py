@@ -15,13 +15,14 @@
   marker-motion shear (:mod:`farm_core.force.marker_shear`) of weights whose input stage hides the marker
   dots, on simulated presses with the simulated sensor's dot pattern as reference; store it in the weights'
   JSON and report the held-out errors with it. ``farm force train`` ends with the same step.
+
+Training, evaluation and the shear fit on simulated pairs are :mod:`sim.tactile.feats_training`'s; this module
+parses the options, calls it and prints.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -31,37 +32,38 @@ import numpy.typing as npt
 
 from app.cli.arguments import int_at_least, non_negative_float
 from app.cli.output import emit, progress
-from farm_core.atomic_files import write_json_atomic
 from farm_core.errors import ConfigurationError, DataError
-from farm_core.previous_runs import archive_outputs
+from sim.tactile.feats_defaults import (
+    DEFAULT_INPUT_STAGE,
+    DEFAULT_SHEAR_SAMPLES,
+    EVAL_SEED,
+    INPUT_STAGES,
+    MIN_SHEAR_SAMPLES,
+    SHEAR_SEED,
+)
 
 DEFAULT_SAMPLES = 12000
 DEFAULT_STEPS = 20000
 DEFAULT_EVAL_SAMPLES = 200
 DEFAULT_TIME_LIMIT_S = 4800.0
 TRAIN_SEED = 0
-#: the input stage the estimator is trained with: "cell-aligned" (CellAlignedHighPass, the shipped
-#: weights) or "highpass" (ContactHighPass, the layout of the first sim-trained weights)
-INPUT_STAGES = ("cell-aligned", "highpass")
-DEFAULT_INPUT_STAGE = "cell-aligned"
 DEFAULT_POSITION_CODE = 0.0
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_THREADS = 2
-EVAL_SEED = 12345
-#: simulated presses the marker-shear gain is fitted on, and their seed (neither the training's nor EVAL_SEED)
-DEFAULT_SHEAR_SAMPLES = 400
-#: the fewest simulated presses the marker-shear gain is fitted on (one gain: a few presses already fit it,
-#: fewer leave it to the presses' noise)
-MIN_SHEAR_SAMPLES = 10
-SHEAR_SEED = 999
-#: what a training run writes into --out (weights, then their config with the normalisation and stage)
-TRAINED_FILES = ("sim_feats.safetensors", "sim_feats.json")
 
 
 def register(sub: Any) -> None:
+    """Add ``farm force`` and its actions (estimate, train, evaluate, calibrate-shear) to ``sub``."""
     parser = sub.add_parser("force", help="FEATS force estimation and the sim-trained estimator")
     fsub = parser.add_subparsers(dest="force_command", required=True, metavar="ACTION")
+    _register_estimate(fsub)
+    _register_train(fsub)
+    _register_evaluate(fsub)
+    _register_calibrate_shear(fsub)
 
+
+def _register_estimate(fsub: Any) -> None:
+    """``farm force estimate``: its options."""
     est = fsub.add_parser("estimate", help="estimate the force of one tactile image")
     est.add_argument("--image", required=True, help="tactile image (PNG/JPEG; 320x240 FEATS crop unless --raw)")
     est.add_argument("--weights", default=None, help="weights (.safetensors, or FEATS .pt/.pth); default: shipped")
@@ -77,6 +79,9 @@ def register(sub: Any) -> None:
     est.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     est.set_defaults(handler=_estimate)
 
+
+def _register_train(fsub: Any) -> None:
+    """``farm force train``: its options."""
     tr = fsub.add_parser("train", help="train the FEATS network on simulated tactile data")
     tr.add_argument("--out", required=True, help="output folder for sim_feats.safetensors and sim_feats.json")
     tr.add_argument(
@@ -139,6 +144,9 @@ def register(sub: Any) -> None:
     tr.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     tr.set_defaults(handler=_train)
 
+
+def _register_evaluate(fsub: Any) -> None:
+    """``farm force evaluate``: its options."""
     ev = fsub.add_parser("evaluate", help="held-out errors of weights on simulated tactile data, and their floor")
     ev.add_argument("--weights", default=None, help="weights (.safetensors with its JSON, or FEATS); default: shipped")
     ev.add_argument("--norm", default=None, help="normalisation (FEATS .npy or JSON); default: next to weights")
@@ -153,6 +161,9 @@ def register(sub: Any) -> None:
     ev.add_argument("--json", action="store_true", help="print one JSON object on standard output")
     ev.set_defaults(handler=_evaluate)
 
+
+def _register_calibrate_shear(fsub: Any) -> None:
+    """``farm force calibrate-shear``: its options."""
     cs = fsub.add_parser("calibrate-shear", help="fit the marker-motion shear of sim-trained weights")
     cs.add_argument("--weights", required=True, help="weights (.safetensors with its JSON config, updated in place)")
     cs.add_argument(
@@ -204,62 +215,13 @@ def _estimate(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- train --------------------------------------------------------------------------------------------
-def _draw_fn(seed: int, transform: Any = None, nominal: bool = False) -> Any:
-    """``draw(n)``: n simulated (image, grid) pairs; images passed through ``transform`` when given;
-    ``nominal``: every sample with the simulated rig's sensor look (no appearance randomisation)."""
-    from sim.tactile.dataset import DatasetConfig, TactileDataGenerator
-
-    gen = TactileDataGenerator(DatasetConfig(randomize_appearance=not nominal), seed=seed)
-
-    def draw(n: int) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
-        samples = [gen.sample() for _ in range(n)]
-        images = [transform(s.image) if transform else s.image for s in samples]
-        return np.stack(images), np.stack([s.grid_n for s in samples])
-
-    return draw
-
-
-def fz_floor(grids: npt.NDArray[np.float64], nominal: bool) -> dict[str, float]:
-    """The normal-force error floor of held-out samples with ground-truth ``grids`` (N x 3 x 24 x 32, N per
-    cell): what no estimator can beat because the frame does not show the gel's stiffness or the lights'
-    gain (:mod:`sim.tactile.force_floor`), in N and as a fraction of the mean ``|fz|``."""
-    from sim.tactile.dataset import DatasetConfig
-    from sim.tactile.force_floor import fz_mae_floor_n, relative_floor
-
-    config = DatasetConfig(randomize_appearance=not nominal)
-    return {
-        "fz_mae_floor_n": fz_mae_floor_n(grids[:, 2].sum(axis=(1, 2)), config),
-        "fz_mae_floor_fraction": relative_floor(config),
-    }
-
-
-def heldout_nominal(estimator: Any, samples: int) -> dict[str, Any]:
-    """Held-out errors (:func:`farm_core.force.training.evaluate`) on ``samples`` pairs rendered with the
-    simulated rig's own sensor look, the appearance its tactile sensor produces (the training and the
-    ``heldout`` set randomise it to stand for other sensors)."""
-    from farm_core.force.training import evaluate
-
-    progress(f"force train: evaluating on {samples} held-out samples with the simulated rig's sensor look")
-    images, grids = _draw_fn(EVAL_SEED, nominal=True)(samples)
-    floor = fz_floor(grids, nominal=True)
-    return evaluate(estimator, images, grids) | floor | {"seed": EVAL_SEED, "appearance": "nominal"}
-
-
+# -- evaluate, train, calibrate-shear ----------------------------------------------------------------
 def _evaluate(args: argparse.Namespace) -> int:
-    from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimator
-    from farm_core.force.training import evaluate
+    from farm_core.force.estimator import SIM_WEIGHTS
+    from sim.tactile.feats_training import evaluate_weights
 
-    weights = args.weights or SIM_WEIGHTS
-    estimator = ForceEstimator.load(weights, args.norm)
-    nominal = args.look == "nominal"
-    progress(f"force evaluate: {args.samples} simulated samples (seed {args.seed}, {args.look} sensor look)")
-    images, grids = _draw_fn(args.seed, nominal=nominal)(args.samples)
-    metrics = evaluate(estimator, images, grids)
-    emit(
-        {"weights": str(weights), "seed": args.seed, "appearance": args.look} | metrics | fz_floor(grids, nominal),
-        args.json,
-    )
+    result = evaluate_weights(args.weights or SIM_WEIGHTS, args.norm, args.samples, args.seed, args.look, progress)
+    emit(result, args.json)
     return 0
 
 
@@ -288,33 +250,9 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _train(args: argparse.Namespace) -> int:
     extra_cfg = _train_overrides(args)
-    import torch
+    from farm_core.force.training import TrainConfig
+    from sim.tactile.feats_training import SimFeatsRun, train_sim_feats
 
-    from farm_core.force.estimator import ForceEstimator, save_checkpoint
-    from farm_core.force.training import TrainConfig, evaluate, normalization_from_grids, train_feats
-
-    torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    progress(f"force train: pilot draw for the normalisation (pid {os.getpid()})")
-    from farm_core.force.preprocess import CellAlignedHighPass, ContactHighPass
-
-    # sensor-independent input stage, stored in the checkpoint config
-    swap: ContactHighPass | CellAlignedHighPass = CellAlignedHighPass()
-    if args.input_stage == "highpass":
-        swap = ContactHighPass(position_code=args.position_code)
-    init_model = None
-    if args.init:
-        init = ForceEstimator.load(args.init, backend="eager")
-        init_model, norm = init.model.float(), init.normalization
-        if isinstance(init.input_transform, ContactHighPass | CellAlignedHighPass):
-            swap = init.input_transform  # the stage the init weights were trained with
-        for p in init_model.parameters():
-            p.requires_grad_(True)
-    else:
-        pilot_imgs, pilot_grids = _draw_fn(args.seed + 1000)(300)
-        norm = normalization_from_grids(pilot_grids)
-        del pilot_imgs
     cfg = TrainConfig(
         **extra_cfg,
         steps=args.steps,
@@ -324,135 +262,21 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         time_limit_s=args.time_limit_s or None,
     )
-
-    def report(p: dict[str, Any]) -> None:
-        progress(
-            f"step {p['step']:5d} loss {p['loss']:.5f} grid {p['loss_grid']:.5f} fz_rmse {p['fz_rmse_n']:.3f} N "
-            f"lr {p['lr']:.2e} {p['elapsed_s']:.0f} s"
-        )
-
-    window = None
-    if isinstance(swap, CellAlignedHighPass):  # its images are one grey outside the head's centre
-        from farm_core.force.preprocess import CELL_ALIGNED_BACKGROUND_U8
-
-        window = (swap.content_region, CELL_ALIGNED_BACKGROUND_U8 / 255.0)
-    model, history = train_feats(_draw_fn(args.seed, swap), norm, cfg, progress=report, model=init_model, window=window)
-    history["init"] = str(args.init) if args.init else None
-    if args.init:
-        # the run that made the init weights, so the JSON keeps the whole chain that reproduces them
-        init_cfg = Path(args.init).with_suffix(".json")
-        if init_cfg.is_file():
-            prior = json.loads(init_cfg.read_text())
-            history["init_training"] = prior.get("training")
-            history["init_heldout"] = prior.get("heldout")
-    # weights already in --out (an earlier run, or the --init weights themselves) are moved aside, not
-    # written over
-    moved_to = archive_outputs(out, TRAINED_FILES)
-    if moved_to is not None:
-        progress(f"force train: the weights that were in {out} are now in {moved_to}")
-        if args.init and Path(args.init).resolve().parent == out.resolve() and Path(args.init).name in TRAINED_FILES:
-            history["init"] = str(moved_to / Path(args.init).name)
-    estimator = ForceEstimator(model, norm, input_transform=swap)
-    progress(f"force train: evaluating on {args.eval_samples} held-out samples")
-    ev_imgs, ev_grids = _draw_fn(EVAL_SEED)(args.eval_samples)
-    metrics_fp32 = evaluate(estimator, ev_imgs, ev_grids)
-    path = save_checkpoint(
-        model,
-        norm,
-        out / TRAINED_FILES[0],
-        extra={"training": history, "data": {"generator": "sim.tactile.dataset", "seed": args.seed}},
-        input_transform=swap,
+    run = SimFeatsRun(
+        out=Path(args.out),
+        config=cfg,
+        input_stage=args.input_stage,
+        position_code=args.position_code,
+        init=args.init,
+        eval_samples=args.eval_samples,
+        shear_samples=args.shear_samples,
     )
-    cfg_path = path.with_suffix(".json")
-    shear_note = "not needed: the network sees the marker dots"
-    if isinstance(swap, CellAlignedHighPass | ContactHighPass):  # the stage hides the dots: shear from them
-        try:
-            calibrate_marker_shear(path, args.shear_samples, SHEAR_SEED)
-            shear_note = f"fitted on {args.shear_samples} presses"
-        except DataError as err:  # e.g. a network too short-trained to see any press: no shear, still weights
-            shear_note = f"not fitted ({err}); run farm force calibrate-shear on better weights"
-            progress(f"force train: marker shear {shear_note}")
-    # the stored (fp16) weights, with their marker shear, are what ships: evaluate those
-    stored = ForceEstimator.load(path)
-    metrics = evaluate(stored, ev_imgs, ev_grids)
-    data = json.loads(cfg_path.read_text())
-    data["heldout"] = (
-        metrics | fz_floor(ev_grids, nominal=False) | {"seed": EVAL_SEED, "fp32_fz_mae_n": metrics_fp32["fz_mae_n"]}
-    )
-    data["heldout_nominal"] = heldout_nominal(stored, args.eval_samples)
-    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
-    emit(
-        {
-            "weights": str(path),
-            "config": str(cfg_path),
-            "steps_done": history["steps_done"],
-            "samples_drawn": history["samples_drawn"],
-            "train_seconds": round(history["train_seconds"], 1),
-            "heldout": data["heldout"],
-            "heldout_nominal": data["heldout_nominal"],
-            "marker_shear": shear_note,
-            "earlier_weights_moved_to": str(moved_to) if moved_to is not None else None,
-        },
-        args.json,
-    )
+    emit(train_sim_feats(run, progress), args.json)
     return 0
 
 
-# -- calibrate-shear ----------------------------------------------------------------------------------
-def calibrate_marker_shear(weights: Path, samples: int, seed: int) -> dict[str, Any]:
-    """Fit the marker-shear gain of ``weights`` on ``samples`` simulated presses (seed ``seed``) and write the
-    ``marker_shear`` entry of its JSON config; returns that entry with the fit's sample count."""
-    from farm_core.force.estimator import MARKER_SHEAR_KEY, ForceEstimator, checkpoint_config_path
-    from farm_core.force.marker_shear import MarkerShear, fit_gain
-    from sim.tactile.dataset import TactileDataGenerator
-    from sim.tactile.render import load_nocontact_rgb
-
-    if samples < MIN_SHEAR_SAMPLES:
-        raise ConfigurationError(f"--samples must be >= {MIN_SHEAR_SAMPLES}")
-    estimator = ForceEstimator.load(weights)
-    estimator.shear = None  # the network's normal grid is what the shear is read against
-    probe = MarkerShear.from_frame(load_nocontact_rgb(), 1.0)  # the simulated sensor's dot pattern
-    gen = TactileDataGenerator(seed=seed)
-    features, totals = [], []
-    progress(f"force calibrate-shear: fitting on {samples} simulated presses (seed {seed})")
-    for _ in range(samples):
-        s = gen.sample()
-        normal = estimator.estimate(s.image).grid_n[2]
-        features.append(probe.displacement_feature(s.image, normal))
-        totals.append(s.total_n[:2])
-    entry = MarkerShear(probe.reference_px, fit_gain(features, totals), probe.dot_ratio).to_dict()
-    cfg_path = checkpoint_config_path(weights)
-    data = json.loads(cfg_path.read_text())
-    data[MARKER_SHEAR_KEY] = entry | {"fit": {"samples": samples, "seed": seed, "generator": "sim.tactile.dataset"}}
-    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
-    return data[MARKER_SHEAR_KEY]
-
-
 def _calibrate_shear(args: argparse.Namespace) -> int:
-    from farm_core.force.estimator import ForceEstimator
-    from farm_core.force.training import evaluate
+    from sim.tactile.feats_training import recalibrate_shear
 
-    weights = Path(args.weights)
-    if weights.suffix != ".safetensors" or not weights.with_suffix(".json").is_file():
-        raise DataError(f"'{weights}' is not a .safetensors checkpoint with its JSON config next to it")
-    entry = calibrate_marker_shear(weights, args.samples, args.seed)
-    progress(f"force calibrate-shear: evaluating on {args.eval_samples} held-out samples")
-    images, grids = _draw_fn(EVAL_SEED)(args.eval_samples)
-    metrics = evaluate(ForceEstimator.load(weights), images, grids)
-    mean_abs = np.abs(grids[:, :2].sum(axis=(2, 3))).mean(axis=0)
-    cfg_path = weights.with_suffix(".json")
-    data = json.loads(cfg_path.read_text())
-    # the recorded held-out errors now include the marker shear (its other entries, e.g. fp32's, stay)
-    data["heldout"] = dict(data.get("heldout") or {}) | metrics | {"seed": EVAL_SEED}
-    write_json_atomic(cfg_path, data, allow_nan=True)  # the only copy of the normalisation and the stage
-    emit(
-        {
-            "weights": str(weights),
-            "gain_n_per_px3": entry["gain_n_per_px3"],
-            "reference_dots": len(entry["reference_px"]),
-            "heldout": metrics | {"seed": EVAL_SEED},
-            "heldout_mean_abs_shear_n": [float(mean_abs[0]), float(mean_abs[1])],
-        },
-        args.json,
-    )
+    emit(recalibrate_shear(Path(args.weights), args.samples, args.seed, args.eval_samples, progress), args.json)
     return 0
