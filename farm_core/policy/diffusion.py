@@ -194,9 +194,13 @@ class DiffusionPolicy(nn.Module):
 
     # --------------------------------------------------------------- inference
     def initial_noise(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
-        """The starting sample ``(B, horizon, action_dim)`` (drawn on the CPU so seeds agree across devices)."""
+        """The sampler's starting sample ``(B, horizon, action_dim)``: standard normal (drawn on the CPU so
+        seeds agree across devices) times ``config.inference_noise_scale``."""
         cfg = self.config
-        return torch.randn((batch_size, cfg.horizon, cfg.action_dim), generator=generator).to(self.device)
+        noise = torch.randn((batch_size, cfg.horizon, cfg.action_dim), generator=generator)
+        if cfg.inference_noise_scale != 1.0:
+            noise = noise * cfg.inference_noise_scale
+        return noise.to(self.device)
 
     def conditional_sample(
         self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
