@@ -111,6 +111,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--variant", default="farm", help="policy variant (farm: two image inputs)")
     parser.add_argument("--preset", default="paper", choices=PRESETS, help="network size")
+    parser.add_argument(
+        "--against",
+        default=None,
+        choices=PRESETS,
+        help="a second preset measured in the same run (e.g. --preset cpu --against paper): its figures under "
+        "'against' and ours over its as ratios",
+    )
     parser.add_argument("--no-cuda", action="store_true", help="skip the GPU measurement even when one is present")
 
 
@@ -328,6 +335,18 @@ def _with_ratios(res: dict[str, Any]) -> dict[str, Any]:
     return res
 
 
+def _against(args: argparse.Namespace, device: torch.device, res: dict[str, Any]) -> dict[str, Any]:
+    """``res`` with the ``--against`` preset's figures (same machine, same run, no peer) and the ratios."""
+    other = _measure(argparse.Namespace(**{**vars(args), "preset": args.against}), device, None)
+    other["preset"] = args.against
+    res["against"] = other
+    if "chunk_ms" in other:
+        res["against_ratio_chunk"] = res["chunk_ms"] / other["chunk_ms"]
+    for key in [k for k in res if k.startswith("train_step_s_b") and k in other]:
+        res[f"against_ratio_{key.removeprefix('train_step_s_')}"] = res[key] / other[key]
+    return res
+
+
 def _run_on(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     peer = _Peer(args.peer_python, _peer_payload(args, device.type)) if args.peer_python else None
     try:
@@ -337,6 +356,10 @@ def _run_on(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     finally:
         if peer is not None:
             peer.close()
+    res["preset"] = args.preset
+    if args.against is not None:
+        sys.stderr.write(f"bench policy: measuring the {args.against} preset on {device.type}\n")
+        res = _against(args, device, res)
     return _with_ratios(res)
 
 
