@@ -16,7 +16,9 @@ Example (hardware)::
 ``kind = "sim"`` builds the whole simulated rig from ``[sim]`` settings instead; ``sim`` (no file) is the
 built-in simulated rig. A hardware rig with an ``[emulators]`` table runs its real drivers against
 emulators (:mod:`farm_core.rig.emulator_settings`); ``emulated`` names the repository's
-``rigs/emulated.toml``. Unknown or invalid fields raise :class:`ConfigurationError` naming the field.
+``rigs/emulated.toml``. The ``[safety]`` and ``[deployment]`` tables say how a policy is deployed on a
+hardware rig (:mod:`farm_core.control.deployment_settings`). Unknown or invalid fields raise
+:class:`ConfigurationError` naming the field.
 """
 
 from __future__ import annotations
@@ -62,6 +64,9 @@ class RigConfig(BaseModel):
     sim: dict[str, Any] = Field(default_factory=dict)
     devices: dict[str, DeviceConfig] = Field(default_factory=dict)
     emulators: dict[str, Any] | None = None
+    #: deploying a policy on a hardware rig (:mod:`farm_core.control.deployment_settings`)
+    safety: dict[str, Any] | None = None
+    deployment: dict[str, Any] | None = None
 
     def model_post_init(self, __context: Any) -> None:
         for key in self.devices:
@@ -77,6 +82,11 @@ class RigConfig(BaseModel):
             from farm_core.rig.emulator_settings import parse_emulator_settings
 
             parse_emulator_settings(self.emulators, f"rig '{self.name}'")
+        if self.safety is not None or self.deployment is not None:
+            from farm_core.control.deployment_settings import parse_deployment, parse_safety
+
+            parse_safety(self.safety, f"rig '{self.name}'")
+            parse_deployment(self.deployment, f"rig '{self.name}'")
 
 
 def format_validation_error(prefix: str, err: ValidationError) -> str:

@@ -10,10 +10,13 @@ builds the real drivers, which then speak their real protocols:
   process;
 * ``dynamixel`` (gripper): protocol 2.0 bytes of an XL430 emulator on a pseudo-terminal, and
   ``optitrack`` (pose): NatNet from an emulated Motive on loopback UDP streaming the episode's tracked
-  poses, both in a second child process (:mod:`farm_core.devices.emulators.bus_host`);
-* ``realsense`` (camera) and ``gelsight_mini`` (tactile): the driver's own file path (a librealsense
-  recording, an image sequence read through OpenCV) of a recorded episode's frames, played at the rate
-  they were recorded (:mod:`farm_core.devices.emulators.episode_playback`).
+  poses, and ``gelsight_mini`` (tactile): the episode's tactile frames written into a FIFO at their rate
+  (:mod:`farm_core.devices.emulators.tactile_stream`), which the driver reads through OpenCV as it reads
+  a camera; all three in a second child process (:mod:`farm_core.devices.emulators.bus_host`), whose
+  standard input takes fault commands (``unplug gripper``, ``stall pose``, ``stall tactile``);
+* ``realsense`` (camera): the driver's own file path (a librealsense recording) of the recorded
+  episode's frames, played at the rate they were recorded
+  (:mod:`farm_core.devices.emulators.episode_playback`).
 
 The children end when :meth:`EmulatedHardware.stop` runs, and on their own when their owner's process
 ends (their standard input closes). A device whose driver has no emulator is a configuration error.
@@ -22,6 +25,7 @@ ends (their standard input closes). A device whose driver has no emulator is a c
 from __future__ import annotations
 
 import json
+import os
 import socket
 import sys
 from pathlib import Path
@@ -30,6 +34,7 @@ from typing import Any, Self
 
 from farm_core.devices.emulators.child_process import EmulatorProcess
 from farm_core.devices.emulators.episode_playback import PlaybackMedia
+from farm_core.devices.emulators.tactile_stream import FFMPEG_CAPTURE_OPTIONS
 from farm_core.errors import ConfigurationError, DeviceError
 from farm_core.rig.config import DeviceConfig, RigConfig
 from farm_core.rig.emulator_settings import EmulatorSettings, parse_emulator_settings
@@ -83,6 +88,7 @@ class EmulatedHardware:
         self.arm_host: str | None = None
         self.gripper_port: str | None = None
         self.natnet_command_port: int | None = None
+        self.tactile_fifo: str | None = None
         self._bus: EmulatorProcess | None = None
         self._arm: EmulatorProcess | None = None
 
@@ -94,7 +100,7 @@ class EmulatedHardware:
     def start(self) -> Self:
         """Start the emulators the rig's devices need and wait until each is ready (or raise DeviceError)."""
         try:
-            if "gripper" in self.cfg.devices or "pose" in self.cfg.devices:
+            if {"gripper", "pose", "tactile"} & set(self.cfg.devices):
                 self._start_bus()
             if "arm" in self.cfg.devices:
                 self._start_arm()
@@ -113,11 +119,20 @@ class EmulatedHardware:
             "rigid_body_id": self.settings.rigid_body_id,
             "rigid_body": str(pose.get("rigid_body", "gripper")),
         }
+        if "tactile" in self.cfg.devices:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            spec["tactile_pattern"] = self.media.tactile_source
+            spec["tactile_fifo"] = str(self.log_dir.resolve() / f"tactile-{os.getpid()}.pngpipe")
+            spec["tactile_rate_hz"] = self.media.tactile_rate_hz
+            # the driver's OpenCV reads the pipe frame by frame, not after seconds of probing (this process's
+            # FFmpeg captures only: the emulated rig's GelSight is the one that reads through FFmpeg)
+            os.environ.setdefault("OPENCV_FFMPEG_CAPTURE_OPTIONS", FFMPEG_CAPTURE_OPTIONS)
         argv = [sys.executable, "-m", "farm_core.devices.emulators.bus_host", json.dumps(spec)]
         self._bus = EmulatorProcess("gripper bus + NatNet", argv, self.log_dir / "bus_host.log")
         ready = json.loads(self._bus.start(lambda line: line.startswith('{"ready"'), self.settings.startup_timeout_s))
         self.gripper_port = str(ready["gripper_port"])
         self.natnet_command_port = int(ready["natnet_command_port"])
+        self.tactile_fifo = ready.get("tactile_fifo")
 
     def _start_arm(self) -> None:
         host = self.settings.arm_host or free_loopback_host()
@@ -158,9 +173,10 @@ class EmulatedHardware:
                 "height": m.camera_height,
                 "fps": m.camera_fps,
             },
-            # the episode holds FEATS crops already; the loop plays them again and again at their rate
-            "tactile": {"source": m.tactile_source, "raw": False, "loop": True, "rate_hz": m.tactile_rate_hz},
         }
+        if self.tactile_fifo is not None:
+            # the episode holds FEATS crops already; the bus host streams them in a loop at their rate
+            out["tactile"] = {"source": self.tactile_fifo, "raw": False, "loop": False, "rate_hz": m.tactile_rate_hz}
         if self.natnet_command_port is not None:
             out["pose"] = {
                 "server_ip": "127.0.0.1",
@@ -184,10 +200,17 @@ class EmulatedHardware:
                 raise DeviceError(f"the {kind}'s emulator is not running: start() the emulated hardware first")
             fields = {**dcfg.settings(), **connections[kind], "driver": dcfg.driver}
             devices[kind] = DeviceConfig.model_validate(fields)
-        return RigConfig(name=self.cfg.name, kind="hardware", devices=devices)
+        return RigConfig(
+            name=self.cfg.name,
+            kind="hardware",
+            devices=devices,
+            safety=self.cfg.safety,
+            deployment=self.cfg.deployment,
+        )
 
     def command(self, line: str) -> dict[str, Any]:
-        """Send a command to the gripper bus and NatNet host (``unplug gripper``, ``stall pose``, ...)."""
+        """Send a command to the gripper bus, NatNet and tactile host (``unplug gripper``, ``stall pose``,
+        ``stall tactile``, ``register torque_enable``, ...); returns its JSON answer."""
         if self._bus is None:
             raise DeviceError("the gripper bus and NatNet emulators are not running")
         answer: dict[str, Any] = json.loads(self._bus.request(line))

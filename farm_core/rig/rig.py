@@ -36,6 +36,8 @@ class Rig:
     is_sim: bool = False
     estop: EmergencyStop | None = None
     scene: ScenePoseSource | None = None
+    #: the rig file it was built from (its ``[safety]`` and ``[deployment]`` tables); None when built by hand
+    config: RigConfig | None = None
     extras: dict[str, Any] = field(default_factory=dict)
 
     def devices(self) -> dict[str, Device[Any]]:
@@ -96,7 +98,7 @@ def build_rig(spec: str | Path | RigConfig) -> Rig:
             f"rig '{cfg.name}' runs on emulators: start them first (farm_core.rig.emulated.EmulatedHardware, as "
             "farm serve, farm doctor and farm record do) and build the rig it gives back (rig_config())"
         )
-    rig = Rig(name=cfg.name)
+    rig = Rig(name=cfg.name, config=cfg)
     for kind, dcfg in cfg.devices.items():
         factory = driver_factory(kind, dcfg.driver)
         setattr(rig, kind, factory(f"{cfg.name}.{kind}", dcfg.settings()))

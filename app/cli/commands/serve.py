@@ -74,5 +74,9 @@ def _serve_lab(args: argparse.Namespace, settings: Settings, lab: Lab) -> None:
         host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
         sys.stdout.write(f"FARM Lab is starting; open http://{host}:{settings.port}/?token={secret}\n")
         sys.stdout.flush()
+    if lab.emulators is not None:  # an emulated rig: faults typed on standard input reach its emulators
+        from app.cli.emulator_console import start_emulator_console
+
+        start_emulator_console(lab.emulators)
     app = create_app(settings, lab=lab)
     uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info", access_log=False)
