@@ -299,20 +299,41 @@ class JobManager:
             threading.Thread(target=self._run, args=(live,), name=f"farm-job-{job_id}", daemon=True).start()
 
     def _run(self, live: JobLive) -> None:
+        launch = self._launch_of(live)
+        if launch is None:
+            return
+        argv, out_dir, cwd = launch
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        log_file: IO[str] | None = (out_dir / "job.log").open("a", encoding="utf-8") if out_dir else None
+        proc = self._start_worker(live, argv, cwd, log_file)
+        if proc is None:
+            return
+        stderr_tail = self._follow(live, proc, log_file)
+        status, message = _outcome(live, proc.returncode, stderr_tail)
+        self._finish(live, status, proc.returncode, message)
+
+    def _launch_of(self, live: JobLive) -> tuple[list[str], Path | None, str | None] | None:
+        """The job's command line, output folder and working directory from its row; None (the job
+        finished as failed or cancelled) when the row is gone or the job was cancelled before it started."""
         with self.db.session() as s:
             job = s.get(Job, live.job_id)
             if job is None:
                 self._finish(live, JobStatus.failed, None, "job row vanished")
-                return
+                return None
             argv = list(job.command)
             out_dir = Path(job.out_dir) if job.out_dir else None
             cwd = job.params.get("cwd")
         if live.cancel_requested:
             self._finish(live, JobStatus.cancelled, None, "cancelled before it started")
-            return
-        if out_dir is not None:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        log_file: IO[str] | None = (out_dir / "job.log").open("a", encoding="utf-8") if out_dir else None
+            return None
+        return argv, out_dir, cwd
+
+    def _start_worker(
+        self, live: JobLive, argv: list[str], cwd: str | None, log_file: IO[str] | None
+    ) -> subprocess.Popen[bytes] | None:
+        """Start the worker process in its own session and mark the job running (terminating it at once
+        when it was cancelled meanwhile); None, with the job finished as failed, when it cannot start."""
         env = {**os.environ, **self.worker_env}
         env[JOB_ENV] = str(live.job_id)
         env["PYTHONUNBUFFERED"] = "1"
@@ -330,7 +351,7 @@ class JobManager:
             if log_file:
                 log_file.close()
             self._finish(live, JobStatus.failed, None, f"cannot start the worker: {err}")
-            return
+            return None
         live.process = proc
         live.status = JobStatus.running
         if live.cancel_requested:  # cancelled while starting
@@ -341,6 +362,12 @@ class JobManager:
             job.status = JobStatus.running
             job.pid = proc.pid
             job.started_at = utcnow()
+        return proc
+
+    def _follow(self, live: JobLive, proc: subprocess.Popen[bytes], log_file: IO[str] | None) -> deque[str]:
+        """Read the worker's output until it exits: every line into ``log_file``, its events applied to
+        ``live``, the other lines kept as its log, the state flushed to the database as it changes; closes
+        ``log_file`` and returns the last lines of standard error."""
         stderr_tail: deque[str] = deque(maxlen=20)
 
         def on_line(stream: str, line: str) -> None:
@@ -370,19 +397,7 @@ class JobManager:
             r.join(timeout=5.0)
         if log_file is not None:
             log_file.close()
-        rc = proc.returncode
-        if live.stopped_by_shutdown:
-            status, message = JobStatus.failed, "the server stopped while the job ran; start it again"
-        elif live.cancel_requested:
-            status, message = JobStatus.cancelled, "cancelled"
-        elif rc == 0:
-            status, message = JobStatus.succeeded, None
-        elif live.error is not None:
-            status, message = JobStatus.failed, f"worker exited with code {rc}: {live.error.message}"
-        else:  # no error event (a crash, a signal): the end of its standard error says why
-            last = " | ".join(list(stderr_tail)[-3:])
-            status, message = JobStatus.failed, f"worker exited with code {rc}" + (f": {last}" if last else "")
-        self._finish(live, status, rc, message)
+        return stderr_tail
 
     _last_flush: dict[int, float] = {}  # noqa: RUF012 - per-process throttle table
 
@@ -450,6 +465,22 @@ class JobManager:
             with self._lock:
                 self._running.discard(live.job_id)
             self._schedule()
+
+
+def _outcome(live: JobLive, rc: int | None, stderr_tail: deque[str]) -> tuple[str, str | None]:
+    """The status and message a worker that exited with ``rc`` ends its job with: failed when the server
+    stopped, cancelled when asked, succeeded on 0, else failed with its error event or, without one (a
+    crash, a signal), the end of its standard error."""
+    if live.stopped_by_shutdown:
+        return JobStatus.failed, "the server stopped while the job ran; start it again"
+    if live.cancel_requested:
+        return JobStatus.cancelled, "cancelled"
+    if rc == 0:
+        return JobStatus.succeeded, None
+    if live.error is not None:
+        return JobStatus.failed, f"worker exited with code {rc}: {live.error.message}"
+    last = " | ".join(list(stderr_tail)[-3:])
+    return JobStatus.failed, f"worker exited with code {rc}" + (f": {last}" if last else "")
 
 
 def _read_lines(stream: IO[bytes] | None, name: str, on_line: Callable[[str, str], None]) -> None:
