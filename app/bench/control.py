@@ -218,57 +218,46 @@ def _jitter_ms(res: RunResult, period_s: float) -> dict[str, float]:
     }
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    torch.set_num_threads(max(1, int(args.threads)))
-    device = _device(args.device)
-    layout = ActionLayout.for_variant(VARIANT)
-    T0 = np.eye(4)
-    T0[:3, 3] = (0.5, 0.0, 0.3)
-    scripted = GoToPolicy(layout, T0, width_m=0.025, force_n=-4.0)
-    sys.setswitchinterval(0.001)  # the control threads get the GIL back within 1 ms of waking
-
-    baseline: dict[str, Any] | None = None
-    if args.baseline_duration > 0:
-        progress(f"bench control: baseline without inference load, {args.baseline_duration:.0f} s")
-        baseline = _jitter_ms(_run(scripted, args.baseline_duration), CONTROL_PERIOD_S)
-
-    load: Any = None
-    load_desc = "none"
-    child: Any = None
-    if args.load != "none" and args.inference == "process":
+def _start_load(args: argparse.Namespace, device: torch.device) -> tuple[Any, str, Any]:
+    """The inference load ``args`` ask for (None for none), what it is, and the child process it runs in
+    when ``--inference process`` (None otherwise; the caller closes it)."""
+    if args.load == "none":
+        return None, "none", None
+    if args.inference == "process":
         from farm_core.control.inference_process import ProcessChunkPolicy
 
         progress("bench control: starting the inference process")
         child = ProcessChunkPolicy(_SyncedLoad, args.load, str(device), args.fast, threads=max(1, int(args.threads)))
-        load, load_desc = child, f"{args.load} load in a child process ({child.description})"
-    elif args.load != "none":
-        load = _SyncedLoad(args.load, str(device), args.fast)
-        load_desc = load.description
-    policy: Any = scripted
-    loaded: _LoadedPolicy | None = None
-    if load is not None:
-        loaded = _LoadedPolicy(load, scripted)
-        progress("bench control: warming up the inference load")
-        obs = {
-            k: np.zeros((2, *s.shape), dtype=np.uint8 if s.kind == "image" else np.float32)
-            for k, s in variant_schema(VARIANT).features.items()
-            if k != ACTION
-        }
-        obs[STATE][:, 2:5] = T0[:3, 3]
-        loaded.predict_chunk(obs)
-        loaded.times_s.clear()
-        policy = loaded
-    progress(f"bench control: {args.duration:.0f} s of control with load: {load_desc}")
-    try:
-        res = _run(policy, args.duration)
-    finally:
-        if child is not None:
-            child.close()
+        return child, f"{args.load} load in a child process ({child.description})", child
+    load = _SyncedLoad(args.load, str(device), args.fast)
+    return load, load.description, None
+
+
+def _warmed_up(load: Any, scripted: GoToPolicy, T0: np.ndarray) -> _LoadedPolicy:
+    """``scripted`` with ``load`` run on every chunk, after one warm-up prediction (not timed) on a zero
+    observation at the start pose ``T0``."""
+    loaded = _LoadedPolicy(load, scripted)
+    progress("bench control: warming up the inference load")
+    obs = {
+        k: np.zeros((2, *s.shape), dtype=np.uint8 if s.kind == "image" else np.float32)
+        for k, s in variant_schema(VARIANT).features.items()
+        if k != ACTION
+    }
+    obs[STATE][:, 2:5] = T0[:3, 3]
+    loaded.predict_chunk(obs)
+    loaded.times_s.clear()
+    return loaded
+
+
+def _summary(res: RunResult, inference_s: np.ndarray) -> dict[str, Any]:
+    """The control loop's figures of the run ``res``: tick jitter against the target, policy jitter, actions
+    and chunks, the inference times ``inference_s`` against the span of a chunk, frame-to-command latency
+    and how the run ended."""
     jit = _jitter_ms(res, CONTROL_PERIOD_S)
     pol = np.abs(np.asarray(res.policy_periods_s) - 1.0 / 7.0) * 1e3
-    inf = np.asarray(loaded.times_s if loaded is not None else res.inference_latency_s)
+    inf = inference_s
     chunk_span_s = 16 / 7.0
-    result: dict[str, Any] = {
+    return {
         "p50_ms": jit["p50_ms"],
         "p99_ms": jit["p99_ms"],
         "max_ms": jit["max_ms"],
@@ -289,6 +278,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "frame_to_command_p99_ms": float(np.percentile(np.asarray(res.control_latency_s) * 1e3, 99))
         if res.control_latency_s
         else None,
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the control loop on the analytic plant for ``args.duration`` seconds with the inference load
+    ``args.load`` (after a baseline without it, when asked); returns the jitter and latency figures."""
+    torch.set_num_threads(max(1, int(args.threads)))
+    device = _device(args.device)
+    layout = ActionLayout.for_variant(VARIANT)
+    T0 = np.eye(4)
+    T0[:3, 3] = (0.5, 0.0, 0.3)
+    scripted = GoToPolicy(layout, T0, width_m=0.025, force_n=-4.0)
+    sys.setswitchinterval(0.001)  # the control threads get the GIL back within 1 ms of waking
+
+    baseline: dict[str, Any] | None = None
+    if args.baseline_duration > 0:
+        progress(f"bench control: baseline without inference load, {args.baseline_duration:.0f} s")
+        baseline = _jitter_ms(_run(scripted, args.baseline_duration), CONTROL_PERIOD_S)
+    load, load_desc, child = _start_load(args, device)
+    loaded = _warmed_up(load, scripted, T0) if load is not None else None
+    progress(f"bench control: {args.duration:.0f} s of control with load: {load_desc}")
+    try:
+        res = _run(loaded if loaded is not None else scripted, args.duration)
+    finally:
+        if child is not None:
+            child.close()
+    inf = np.asarray(loaded.times_s if loaded is not None else res.inference_latency_s)
+    return _summary(res, inf) | {
         "load": load_desc,
         "inference": args.inference if load is not None else "none",
         "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""),
@@ -298,4 +315,3 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "run_error": res.error,
         "baseline_no_load": baseline,
     }
-    return result
