@@ -216,6 +216,55 @@ def _too_large(what: str, size: int) -> ConfigurationError:
     )
 
 
+def _shipped_facts(src: Path, doc: dict[str, Any], task: str | None) -> dict[str, Any]:
+    """The ``"demonstrations"`` a checkpoint at ``src`` (config ``doc``) ships with: what it already
+    recorded, else :func:`demonstration_facts` of the dataset it names; ``task`` overrides the task."""
+    recorded = doc.get("demonstrations")
+    if isinstance(recorded, dict):
+        facts = dict(recorded)
+    elif doc.get("dataset"):
+        facts = demonstration_facts(doc["dataset"])
+    else:
+        raise ConfigurationError(
+            f"{src / CONFIG_NAME} names no training dataset: a shipped policy needs the dataset's facts "
+            "(force and width source, camera size, dataset step) recorded at ship time"
+        )
+    if task is not None:
+        facts["task"] = task
+    return facts
+
+
+def _write_in_place(base: Path, name: str, src_model: Path, config_text: str, training_text: str | None) -> Path:
+    """Write ``base/name`` (the model copied from ``src_model``, the config, the training record when given)
+    under a temporary name, synced, and rename it into place, an earlier one renamed away just before and
+    put back if that fails; returns the folder."""
+    base.mkdir(parents=True, exist_ok=True)
+    final = base / name
+    tmp = base / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    old = base / f".{name}.old-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        shutil.copyfile(src_model, tmp / MODEL_NAME)
+        (tmp / CONFIG_NAME).write_text(config_text)
+        if training_text is not None:
+            (tmp / TRAINING_NAME).write_text(training_text)
+        for p in tmp.iterdir():
+            _fsync_file(p)
+        _fsync_dir(tmp)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists() and not final.exists():
+            with contextlib.suppress(OSError):
+                os.replace(old, final)
+        raise
+    _fsync_dir(base)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
 def ship_checkpoint(
     checkpoint: str | Path,
     name: str,
@@ -245,18 +294,7 @@ def ship_checkpoint(
     model_size = (src / MODEL_NAME).stat().st_size
     if model_size > MAX_BYTES:
         raise _too_large(str(src / MODEL_NAME), model_size)
-    recorded = doc.get("demonstrations")
-    if isinstance(recorded, dict):
-        facts = dict(recorded)
-    elif doc.get("dataset"):
-        facts = demonstration_facts(doc["dataset"])
-    else:
-        raise ConfigurationError(
-            f"{src / CONFIG_NAME} names no training dataset: a shipped policy needs the dataset's facts "
-            "(force and width source, camera size, dataset step) recorded at ship time"
-        )
-    if task is not None:
-        facts["task"] = task
+    facts = _shipped_facts(src, doc, task)
     doc = {
         **doc,
         "demonstrations": facts,
@@ -272,33 +310,7 @@ def ship_checkpoint(
     total = model_size + len(config_text.encode()) + (len(training_text.encode()) if training_text else 0)
     if total > MAX_BYTES:
         raise _too_large(f"shipped policy '{name}' (model, config and training record)", total)
-
-    base = _root(root)
-    base.mkdir(parents=True, exist_ok=True)
-    final = base / name
-    tmp = base / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
-    old = base / f".{name}.old-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        shutil.copyfile(src / MODEL_NAME, tmp / MODEL_NAME)
-        (tmp / CONFIG_NAME).write_text(config_text)
-        if training_text is not None:
-            (tmp / TRAINING_NAME).write_text(training_text)
-        for p in tmp.iterdir():
-            _fsync_file(p)
-        _fsync_dir(tmp)
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old.exists() and not final.exists():
-            with contextlib.suppress(OSError):
-                os.replace(old, final)
-        raise
-    _fsync_dir(base)
-    shutil.rmtree(old, ignore_errors=True)
-    return final
+    return _write_in_place(_root(root), name, src / MODEL_NAME, config_text, training_text)
 
 
 __all__ = [
