@@ -33,7 +33,7 @@ INPUT_SCALE_AT_INIT = 4.0
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class FeatsTrainConfig:
     """``steps`` optimiser steps of ``batch_size`` samples, ``fresh_per_step`` of them newly drawn (the rest
     from a replay buffer) until ``buffer_size`` distinct samples were drawn, then only replayed; Adam with
     linear warm-up and cosine decay from ``lr``;
@@ -114,7 +114,7 @@ class _ReplayBuffer:
         self.drawn = 0
 
     def next_batch(
-        self, draw: DrawFn, cfg: TrainConfig, rng: np.random.Generator
+        self, draw: DrawFn, cfg: FeatsTrainConfig, rng: np.random.Generator
     ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
         """A batch of ``cfg.batch_size``: ``cfg.fresh_per_step`` newly drawn samples (a whole batch while the
         buffer holds less than one, none once ``size`` were drawn), the rest replayed from the buffer."""
@@ -138,7 +138,7 @@ class _Schedule:
     """The learning rate of each step: linear warm-up over ``warmup_steps``, then cosine decay to 2% of
     ``lr`` over the larger of the step and the time fraction of the run (started at construction)."""
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: FeatsTrainConfig) -> None:
         self.cfg = cfg
         self.t0 = time.monotonic()
 
@@ -166,7 +166,7 @@ class _Schedule:
         return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * self.fraction(step))))
 
 
-def _channel_weights(cfg: TrainConfig) -> torch.Tensor:
+def _channel_weights(cfg: FeatsTrainConfig) -> torch.Tensor:
     """``cfg.channel_weights`` as a tensor; raises ValueError unless they are 3 non-negative numbers, not
     all 0."""
     channel_w = torch.tensor(cfg.channel_weights, dtype=torch.float32)
@@ -176,7 +176,7 @@ def _channel_weights(cfg: TrainConfig) -> torch.Tensor:
 
 
 def _loss(
-    out: torch.Tensor, target: torch.Tensor, norm: ForceNormalization, channel_w: torch.Tensor, cfg: TrainConfig
+    out: torch.Tensor, target: torch.Tensor, norm: ForceNormalization, channel_w: torch.Tensor, cfg: FeatsTrainConfig
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(loss, grid term, predicted totals)`` of the network output ``out`` (normalised) against the
     ``target`` grids (N per cell): ``grid_weight`` times the channel-weighted MSE of the normalised grids plus
@@ -196,7 +196,7 @@ def _as_input(images: npt.NDArray[np.uint8]) -> torch.Tensor:
 def train_feats(
     draw: DrawFn,
     norm: ForceNormalization,
-    config: TrainConfig | None = None,
+    config: FeatsTrainConfig | None = None,
     progress: ProgressFn | None = None,
     model: FeatsUNet | None = None,
     window: tuple[Region, float] | None = None,
@@ -207,7 +207,7 @@ def train_feats(
     outside the region (the cell-aligned input stage), so each step runs the
     :class:`~farm_core.force.windowed.WindowedFeatsUNet` of the model: the same outputs and gradients for
     about a third of the time."""
-    cfg = config or TrainConfig()
+    cfg = config or FeatsTrainConfig()
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)

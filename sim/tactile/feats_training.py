@@ -26,7 +26,7 @@ from farm_core.force.marker_shear import MarkerShear, fit_gain
 from farm_core.force.network import FeatsUNet
 from farm_core.force.normalization import ForceNormalization
 from farm_core.force.preprocess import CELL_ALIGNED_BACKGROUND_U8, CellAlignedHighPass, ContactHighPass
-from farm_core.force.training import DrawFn, TrainConfig, evaluate, normalization_from_grids, train_feats
+from farm_core.force.training import DrawFn, FeatsTrainConfig, evaluate, normalization_from_grids, train_feats
 from farm_core.force.windowed import Region
 from farm_core.previous_runs import archive_outputs
 from sim.tactile.dataset import DatasetConfig, TactileDataGenerator
@@ -156,7 +156,7 @@ class SimFeatsRun:
     ``shear_samples`` presses for the marker-shear fit."""
 
     out: Path
-    config: TrainConfig
+    config: FeatsTrainConfig
     eval_samples: int
     shear_samples: int
     input_stage: str = DEFAULT_INPUT_STAGE

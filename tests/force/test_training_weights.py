@@ -9,7 +9,7 @@ import torch
 
 from farm_core.force.network import FeatsUNet
 from farm_core.force.normalization import ForceNormalization
-from farm_core.force.training import TrainConfig, train_feats
+from farm_core.force.training import FeatsTrainConfig, train_feats
 
 
 def _draw(shear_scale: float) -> object:
@@ -29,7 +29,7 @@ def _trained(shear_scale: float, weights: tuple[float, float, float]) -> dict[st
     norm = ForceNormalization((-0.05, -0.05, -0.3), (0.05, 0.05, 0.0))
     torch.manual_seed(0)
     model = FeatsUNet()
-    cfg = TrainConfig(steps=2, batch_size=2, buffer_size=4, channel_weights=weights, warmup_steps=1, threads=2)
+    cfg = FeatsTrainConfig(steps=2, batch_size=2, buffer_size=4, channel_weights=weights, warmup_steps=1, threads=2)
     trained, _ = train_feats(_draw(shear_scale), norm, cfg, model=model)  # type: ignore[arg-type]
     return {k: v.detach().clone() for k, v in trained.state_dict().items()}
 
@@ -46,4 +46,4 @@ def test_a_channel_weighted_zero_does_not_change_the_training() -> None:
 def test_channel_weights_are_checked() -> None:
     norm = ForceNormalization((-0.05, -0.05, -0.3), (0.05, 0.05, 0.0))
     with pytest.raises(ValueError, match="channel_weights"):
-        train_feats(_draw(0.0), norm, TrainConfig(steps=1, batch_size=2, channel_weights=(0.0, 0.0, 0.0)))  # type: ignore[arg-type]
+        train_feats(_draw(0.0), norm, FeatsTrainConfig(steps=1, batch_size=2, channel_weights=(0.0, 0.0, 0.0)))  # type: ignore[arg-type]

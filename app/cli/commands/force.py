@@ -93,7 +93,7 @@ def _register_train(fsub: Any) -> None:
         type=int_at_least(0),
         default=None,
         help="newly drawn samples per step until --samples were drawn, the rest of the batch replayed"
-        " (default: TrainConfig's; --batch-size: every step all new data)",
+        " (default: FeatsTrainConfig's; --batch-size: every step all new data)",
     )
     tr.add_argument("--batch-size", type=int_at_least(1), default=DEFAULT_BATCH_SIZE)
     tr.add_argument("--eval-samples", type=int_at_least(1), default=DEFAULT_EVAL_SAMPLES, help="held-out samples")
@@ -108,20 +108,20 @@ def _register_train(fsub: Any) -> None:
     tr.add_argument(
         "--init", default=None, help="start from these weights (.safetensors with its JSON) instead of scratch"
     )
-    tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
+    tr.add_argument("--lr", type=float, default=None, help="peak learning rate (default: FeatsTrainConfig.lr)")
     tr.add_argument(
         "--channel-weights",
         type=float,
         nargs=3,
         metavar=("SX", "SY", "NZ"),
         default=None,
-        help="loss weights of shear x, shear y and normal z (default: TrainConfig.channel_weights)",
+        help="loss weights of shear x, shear y and normal z (default: FeatsTrainConfig.channel_weights)",
     )
     tr.add_argument(
         "--total-weight",
         type=non_negative_float,
         default=None,
-        help="weight of the totals' loss (default: TrainConfig's)",
+        help="weight of the totals' loss (default: FeatsTrainConfig's)",
     )
     tr.add_argument(
         "--input-stage",
@@ -226,7 +226,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The :class:`~farm_core.force.training.TrainConfig` fields the options set beyond the sizes, after
+    """The :class:`~farm_core.force.training.FeatsTrainConfig` fields the options set beyond the sizes, after
     checking every option: bad input stops here, before anything is imported, drawn or written."""
     if args.samples < args.batch_size:
         raise ConfigurationError("--samples must be >= --batch-size")
@@ -250,10 +250,10 @@ def _train_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _train(args: argparse.Namespace) -> int:
     extra_cfg = _train_overrides(args)
-    from farm_core.force.training import TrainConfig
+    from farm_core.force.training import FeatsTrainConfig
     from sim.tactile.feats_training import SimFeatsRun, train_sim_feats
 
-    cfg = TrainConfig(
+    cfg = FeatsTrainConfig(
         **extra_cfg,
         steps=args.steps,
         batch_size=args.batch_size,
