@@ -57,7 +57,7 @@ CHECKPOINT_FORMAT = "farm-feats-v1"
 
 
 @dataclass(frozen=True)
-class ForceEstimate:
+class FeatsEstimate:
     """One estimate: ``grid_n`` 3x24x32 float32 (shear x, shear y, normal z; N per cell, normal negative
     when pressing) and ``total_n`` (fx, fy, fz) float64 N, the grid sums."""
 
@@ -316,7 +316,7 @@ class ForceEstimator:
             self.net = WindowedFeatsUNet(self.model, region, CELL_ALIGNED_BACKGROUND_U8 / 255.0).to(self.device).eval()
         self.normalization = normalization
         self.input_transform = input_transform
-        self._estimates: FrameEstimates[ForceEstimate] = FrameEstimates(ESTIMATE_CACHE_FRAMES)
+        self._estimates: FrameEstimates[FeatsEstimate] = FrameEstimates(ESTIMATE_CACHE_FRAMES)
         self._shear = shear
         #: the digest of the sensor reference the marker shear registers to (None: the shipped one)
         self.marker_reference_digest: str | None = None
@@ -482,7 +482,7 @@ class ForceEstimator:
         x = to_input_tensor(list(staged), channels_last=self.channels_last).to(self.device)
         return self.network(x).cpu().numpy().astype(np.float32, copy=False)
 
-    def estimate_batch(self, frames: Sequence[ImageU8], raw: bool = False) -> list[ForceEstimate]:
+    def estimate_batch(self, frames: Sequence[ImageU8], raw: bool = False) -> list[FeatsEstimate]:
         """Estimates for a batch of frames (one forward pass for those not estimated recently).
 
         A read-only frame (devices publish their images read-only, :func:`farm_core.devices.base.freeze_arrays`)
@@ -492,7 +492,7 @@ class ForceEstimator:
         always computed (their content may have changed since).
         """
 
-        def compute(indices: list[int]) -> list[ForceEstimate]:
+        def compute(indices: list[int]) -> list[FeatsEstimate]:
             estimates = self._compute_batch([frames[i] for i in indices], raw)
             for i, e in zip(indices, estimates, strict=True):
                 if shareable(frames[i]):  # the estimate is shared by every caller that gets it
@@ -512,7 +512,7 @@ class ForceEstimator:
         """Frames given an estimate made for another caller so far."""
         return self._estimates.shared
 
-    def _compute_batch(self, frames: Sequence[ImageU8], raw: bool) -> list[ForceEstimate]:
+    def _compute_batch(self, frames: Sequence[ImageU8], raw: bool) -> list[FeatsEstimate]:
         if len(frames) == 0:
             return []
         crops = self.crops(frames, raw)
@@ -526,9 +526,9 @@ class ForceEstimator:
             for i, crop in enumerate(crops):
                 g[i, :2] = shear.grids(crop, g[i, 2], levels[i] if levels is not None else None)
         totals = g.reshape(g.shape[0], 3, -1).sum(axis=2, dtype=np.float64)
-        return [ForceEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
+        return [FeatsEstimate(grid_n=g[i], total_n=totals[i]) for i in range(g.shape[0])]
 
-    def estimate(self, frame: ImageU8, raw: bool = False) -> ForceEstimate:
+    def estimate(self, frame: ImageU8, raw: bool = False) -> FeatsEstimate:
         """Estimate for one frame (240x320x3 uint8 RGB crop; ``raw=True`` for a raw sensor frame)."""
         return self.estimate_batch([frame], raw=raw)[0]
 

@@ -13,7 +13,7 @@ import numpy.typing as npt
 
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import DataError
-from farm_core.force.estimator import SIM_WEIGHTS, ForceEstimate, ForceEstimator, shared_estimator
+from farm_core.force.estimator import SIM_WEIGHTS, FeatsEstimate, ForceEstimator, shared_estimator
 from farm_core.force.force_image import ForceImageConfig, force_image
 
 
@@ -28,7 +28,7 @@ class TactileForce:
 
     t_ns: int
     seq: int
-    estimate: ForceEstimate
+    estimate: FeatsEstimate
     force_image: npt.NDArray[np.uint8]
     grid_gt_n: npt.NDArray[np.float64] | None = None
 
