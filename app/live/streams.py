@@ -1,5 +1,5 @@
 """The live view's image streams: the wrist camera, the tactile image and the three force channels, each a
-viser GUI image, with what was sent on each (:class:`StreamStats`) for ``farm bench stream``.
+viser GUI image, with what was sent on each (:class:`ImageSendStats`) for ``farm bench stream``.
 
 An image equal to the last one sent is not encoded again; it is sent again (its encoding reused) only with
 ``resend_unchanged``. With ``flush_images`` a sample's images go to the browsers at once.
@@ -47,7 +47,7 @@ class SentImage(NamedTuple):
 
 
 @dataclass
-class StreamStats:
+class ImageSendStats:
     """Per image stream: updates sent, and the recent ones (:class:`SentImage`); ``unchanged``: the new
     samples whose image equalled the one last sent, so the browser already showed it and nothing was sent,
     as (when that was found, host monotonic ns; the sample's capture on the device clock, ns)."""
@@ -63,7 +63,7 @@ class ImageStreams:
     def __init__(self, server: viser.ViserServer, config: LiveViewConfig) -> None:
         self.server = server
         self.config = config
-        self.stats: dict[str, StreamStats] = {k: StreamStats() for k in IMAGE_STREAMS}
+        self.stats: dict[str, ImageSendStats] = {k: ImageSendStats() for k in IMAGE_STREAMS}
         self._lock = threading.Lock()
         self._last_pushed: dict[str, npt.NDArray[Any]] = {}
         self._last_grid: npt.NDArray[np.float64] | None = None
@@ -120,7 +120,7 @@ class ImageStreams:
         return True
 
     def recent(self, stream: str) -> tuple[list[SentImage], list[tuple[int, int]]]:
-        """Copies of ``stream``'s recent sends and unchanged samples (see :class:`StreamStats`), taken
+        """Copies of ``stream``'s recent sends and unchanged samples (see :class:`ImageSendStats`), taken
         together while the view streams on."""
         st = self.stats[stream]
         with self._lock:

@@ -39,7 +39,7 @@ from app.live.hand_control import HandControl
 from app.live.panels import ForcePlot, StatusPanel
 from app.live.runtime_view import RuntimeView
 from app.live.scene_view import SceneView
-from app.live.streams import ImageStreams, StreamStats
+from app.live.streams import ImageSendStats, ImageStreams
 from app.live.threads import lower_priority
 from farm_core.devices.samples import TactileFrame
 from farm_core.errors import FarmError
@@ -94,8 +94,8 @@ class LiveView:
         return len(self.server.get_clients())
 
     @property
-    def stats(self) -> dict[str, StreamStats]:
-        """What was sent on each image stream (see :class:`app.live.streams.StreamStats`)."""
+    def stats(self) -> dict[str, ImageSendStats]:
+        """What was sent on each image stream (see :class:`app.live.streams.ImageSendStats`)."""
         return self.streams.stats
 
     def image_handles(self) -> dict[str, viser.GuiImageHandle]:
