@@ -24,7 +24,7 @@ from farm_core.eval.demos import DemoContext
 from farm_core.eval.observation import Obs
 from farm_core.eval.records import RolloutRecord
 from farm_core.eval.report import write_evaluation
-from farm_core.eval.rollouts import ForceFn, RolloutConfig, TaskEnv, default_force, run_rollouts, summarize
+from farm_core.eval.rollouts import ForceFn, RolloutConfig, RolloutEnv, default_force, run_rollouts, summarize
 
 
 def write_json(path: Path, doc: Any) -> None:
@@ -86,7 +86,7 @@ def outcome_dict(rec: RolloutRecord) -> dict[str, Any]:
 
 
 def evaluate_policy(
-    env_factory: Callable[[], TaskEnv],
+    env_factory: Callable[[], RolloutEnv],
     policy: Any,
     *,
     task: str,

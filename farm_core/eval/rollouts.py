@@ -39,8 +39,9 @@ Info = dict[str, Any]
 FORCE_KEYS = ("force_z_n", "normal_force_n", "force_n", "grip_force_n")
 
 
-class TaskEnv(Protocol):
-    """A Gymnasium-style task environment (see the module docstring)."""
+class RolloutEnv(Protocol):
+    """What a rollout needs of an environment: Gymnasium-style ``reset`` and ``step`` (see the module
+    docstring); :class:`sim.tasks.env.TaskEnv` is one."""
 
     def reset(self, *, seed: int | None = None) -> tuple[Obs, Info]: ...
 
@@ -162,7 +163,7 @@ class ForceTrace(EpisodeHook):
 
 
 def run_rollout(
-    env: TaskEnv,
+    env: RolloutEnv,
     policy: ChunkPolicy,
     seed: int,
     index: int = 0,
@@ -205,7 +206,7 @@ def run_rollout(
 
 
 def run_rollouts(
-    env_factory: Callable[[], TaskEnv],
+    env_factory: Callable[[], RolloutEnv],
     policy: ChunkPolicy,
     n: int,
     seed: int,
