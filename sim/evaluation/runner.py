@@ -32,7 +32,7 @@ from farm_core.rig.rig import Rig
 from sim.contact import TactileRenderer
 from sim.devices import SimArm, SimTactile
 from sim.rig import default_tactile_renderer
-from sim.tasks.base import Outcome
+from sim.tasks.base import TaskOutcome
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.registry import task_entry
 
@@ -62,7 +62,7 @@ class _Rollout:
         self.renderer = renderer
         self.t_s: list[float] = []
         self.f_n: list[float] = []
-        self.decided: list[Outcome] = []
+        self.decided: list[TaskOutcome] = []
 
     def estimate(self, frame: TactileFrame) -> ForceEstimate:
         feats = self.plan.feats
@@ -95,7 +95,7 @@ class _Rollout:
         self.f_n.append(force)
         limit = env.task.config.ee_torque_limit_nm
         if limit > 0 and env.flange_torque_nm() > limit:
-            self.decided.append(Outcome(False, "safety_stop", "end-effector torque limit"))
+            self.decided.append(TaskOutcome(False, "safety_stop", "end-effector torque limit"))
             return True
         outcome = env.task.check(world.model, world.data)
         if outcome is not None:

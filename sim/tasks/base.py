@@ -1,9 +1,9 @@
 """What every simulated FARM task provides to the task environment (:mod:`sim.tasks.env`).
 
-A :class:`Task` contributes its objects to the rig's MJCF as a :class:`~sim.models.umi.SceneFragment`,
+A :class:`SimTask` contributes its objects to the rig's MJCF as a :class:`~sim.models.umi.SceneFragment`,
 randomises them on reset, applies its own physics (detachment, soil, screw resistance) before every
 physics step, watches for crushing and other irreversible events after every physics step, and judges
-the episode: :meth:`Task.check` returns an :class:`Outcome` once the episode is decided.
+the episode: :meth:`SimTask.check` returns a :class:`TaskOutcome` once the episode is decided.
 
 Failure names are the fixed vocabulary of :data:`FAILURES`; the environment adds ``timeout`` and
 ``safety_stop`` itself.
@@ -47,7 +47,7 @@ FAILURES: tuple[str, ...] = (
 
 
 @dataclass(frozen=True, slots=True)
-class Outcome:
+class TaskOutcome:
     """How an episode ended: ``success`` or a ``failure`` from :data:`FAILURES`, and a human ``detail``."""
 
     success: bool
@@ -206,7 +206,7 @@ class TaskState:
             self.failure, self.failure_time_s, self.detail = failure, t_s, detail
 
 
-class Task(ABC):
+class SimTask(ABC):
     """One simulated FARM task (see the module docstring)."""
 
     name: ClassVar[str]
@@ -247,26 +247,26 @@ class Task(ABC):
         """Bookkeeping after each physics step (crush detection and other irreversible events)."""
 
     @abstractmethod
-    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome | None:
-        """Judge the episode after an environment step: an Outcome once decided, else None."""
+    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome | None:
+        """Judge the episode after an environment step: a TaskOutcome once decided, else None."""
 
-    def recorded_failure(self) -> Outcome | None:
+    def recorded_failure(self) -> TaskOutcome | None:
         """An irreversible failure already detected this episode (maybe still within its grace period)."""
         st = self.state
-        return None if st.failure is None else Outcome(False, st.failure, st.detail)
+        return None if st.failure is None else TaskOutcome(False, st.failure, st.detail)
 
-    def failure_after_grace(self, t_s: float) -> Outcome | None:
+    def failure_after_grace(self, t_s: float) -> TaskOutcome | None:
         """The recorded failure once ``config.failure_grace_s`` has passed since it happened (at sim time
         ``t_s``), else None (no failure, or still showing it)."""
         st = self.state
         if st.failure is None or st.failure_time_s is None:
             return None
         if t_s - st.failure_time_s >= self.config.failure_grace_s:
-            return Outcome(False, st.failure, st.detail)
+            return TaskOutcome(False, st.failure, st.detail)
         return None
 
     @abstractmethod
-    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome:
+    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome:
         """The outcome when time runs out (usually ``timeout``, or the more specific failure)."""
 
     @abstractmethod

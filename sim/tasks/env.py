@@ -42,7 +42,7 @@ from farm_core.errors import ConfigurationError
 from sim.contact import TactileRenderer
 from sim.contact_loads import torque_magnitude_nm
 from sim.devices import SimGripper
-from sim.tasks.base import FloatArray, Outcome, Task
+from sim.tasks.base import FloatArray, SimTask, TaskOutcome
 from sim.world import SimWorld
 from sim.world_config import WorldConfig
 
@@ -92,7 +92,7 @@ class TaskEnv:
     """One task on the simulated rig (see the module docstring)."""
 
     def __init__(
-        self, task: Task, config: EnvConfig | None = None, force_estimator: Callable[[SimWorld], float] | None = None
+        self, task: SimTask, config: EnvConfig | None = None, force_estimator: Callable[[SimWorld], float] | None = None
     ) -> None:
         """``force_estimator(world) -> N`` replaces the ground-truth pad normal total (FEATS sign) that the
         gripper controller closes its loop on (e.g. FEATS on the rendered GelSight frame)."""
@@ -110,7 +110,7 @@ class TaskEnv:
         self._ctrl_period_s = 1.0 / self.config.controller_rate_hz
         self._next_ctrl_s = 0.0
         self._done = False
-        self._outcome: Outcome | None = None
+        self._outcome: TaskOutcome | None = None
         self._peak_force_n = 0.0
         self._peak_torque_nm = 0.0
         self._safety: str | None = None
@@ -193,10 +193,10 @@ class TaskEnv:
                 self._next_ctrl_s += self._ctrl_period_s
             w.step(1)
         terminated, truncated = False, False
-        outcome: Outcome | None = None
+        outcome: TaskOutcome | None = None
         if self._safety is not None:
             # a failure that happened first (the key already out, the grape already crushed) is the cause
-            outcome = self.task.recorded_failure() or Outcome(False, "safety_stop", self._safety)
+            outcome = self.task.recorded_failure() or TaskOutcome(False, "safety_stop", self._safety)
             w.set_ee_target(w.ee_pose())
         else:
             outcome = self.task.check(w.model, w.data)

@@ -27,9 +27,9 @@ from sim.tasks import physics as ph
 from sim.tasks.base import (
     FloatArray,
     GraspState,
-    Outcome,
-    Task,
+    SimTask,
     TaskConfig,
+    TaskOutcome,
     TaskState,
     grasp_state,
     jitter,
@@ -100,7 +100,7 @@ def _bowl_xml(cfg: GrapeConfig) -> str:
     return "\n".join(parts)
 
 
-class GrapeTask(Task):
+class GrapeTask(SimTask):
     """The grape picking task (see the module docstring)."""
 
     name = "grape"
@@ -253,7 +253,7 @@ class GrapeTask(Task):
         bx, by = self.state.params["bowl_x"], self.state.params["bowl_y"]
         return math.hypot(p[0] - bx, p[1] - by) < self.config.bowl_radius_m
 
-    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome | None:
+    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome | None:
         c, st = self.config, self.state
         t = float(data.time)
         if st.failure is not None:
@@ -268,7 +268,7 @@ class GrapeTask(Task):
                 if st.rest_since_s is None:
                     st.rest_since_s = t
                 if t - st.rest_since_s >= c.rest_time_s:
-                    return Outcome(True, None, "grape intact in the bowl")
+                    return TaskOutcome(True, None, "grape intact in the bowl")
             else:
                 st.rest_since_s = None
         else:
@@ -279,14 +279,14 @@ class GrapeTask(Task):
                 where = "still on the toothpick" if st.attached else "dropped"
                 st.fail("slipped", t, f"grape left the fingers ({where})")
                 if c.failure_grace_s <= 0:
-                    return Outcome(False, "slipped", st.detail)
+                    return TaskOutcome(False, "slipped", st.detail)
         return None
 
-    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome:
+    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome:
         recorded = self.recorded_failure()
         if recorded is not None:
             return recorded
-        return Outcome(False, "timeout", "grape not in the bowl when time ran out")
+        return TaskOutcome(False, "timeout", "grape not in the bowl when time ran out")
 
     def privileged(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, Any]:
         st = self.state

@@ -27,9 +27,9 @@ from sim.models.umi import SceneFragment
 from sim.tasks import physics as ph
 from sim.tasks.base import (
     FloatArray,
-    Outcome,
-    Task,
+    SimTask,
     TaskConfig,
+    TaskOutcome,
     TaskState,
     grasp_state,
     jitter,
@@ -125,7 +125,7 @@ def _plant_xml(cfg: PlantConfig) -> str:
     )
 
 
-class PlantTask(Task):
+class PlantTask(SimTask):
     """The plant insertion task (see the module docstring)."""
 
     name = "plant"
@@ -285,24 +285,24 @@ class PlantTask(Task):
                 return True
         return False
 
-    def _judge_released(self, data: mujoco.MjData) -> Outcome:
+    def _judge_released(self, data: mujoco.MjData) -> TaskOutcome:
         c = self.config
         d = self.depth_m(data)
         tip = self.stem_tip_w(data)
         p = self.state.params
         in_pot = math.hypot(tip[0] - p["pot_x"], tip[1] - p["pot_y"]) < c.pot_inner_radius_m
         if not in_pot:
-            return Outcome(False, "slipped", "the plant was dropped outside the pot")
+            return TaskOutcome(False, "slipped", "the plant was dropped outside the pot")
         if d < c.min_depth_m:
-            return Outcome(False, "not_inserted", f"inserted {d * 100:.1f} cm < {c.min_depth_m * 100:.1f} cm")
+            return TaskOutcome(False, "not_inserted", f"inserted {d * 100:.1f} cm < {c.min_depth_m * 100:.1f} cm")
         tilt = self.tilt_deg(data)
         if tilt >= c.max_tilt_deg:
-            return Outcome(False, "tilted", f"tilt {tilt:.1f} deg >= {c.max_tilt_deg:.0f} deg")
+            return TaskOutcome(False, "tilted", f"tilt {tilt:.1f} deg >= {c.max_tilt_deg:.0f} deg")
         if self.touches_rim(data):
-            return Outcome(False, "tilted", "the plant touches the pot rim")
-        return Outcome(True, None, f"upright ({tilt:.1f} deg), {d * 100:.1f} cm deep, released")
+            return TaskOutcome(False, "tilted", "the plant touches the pot rim")
+        return TaskOutcome(True, None, f"upright ({tilt:.1f} deg), {d * 100:.1f} cm deep, released")
 
-    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome | None:
+    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome | None:
         c, st = self.config, self.state
         t = float(data.time)
         if st.failure is not None:
@@ -322,14 +322,14 @@ class PlantTask(Task):
             return self._judge_released(data)
         return None
 
-    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome:
+    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome:
         st = self.state
         recorded = self.recorded_failure()
         if recorded is not None:
             return recorded
         if st.had_grasp and self.depth_m(data) < self.config.min_depth_m:
-            return Outcome(False, "not_inserted", "time ran out before the plant was inserted")
-        return Outcome(False, "timeout", "the plant was not released in the pot when time ran out")
+            return TaskOutcome(False, "not_inserted", "time ran out before the plant was inserted")
+        return TaskOutcome(False, "timeout", "the plant was not released in the pot when time ran out")
 
     def privileged(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, Any]:
         st = self.state

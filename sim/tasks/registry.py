@@ -19,7 +19,7 @@ from farm_core.errors import ConfigurationError
 
 if TYPE_CHECKING:
     from sim.experts.base import Expert
-    from sim.tasks.base import Task
+    from sim.tasks.base import SimTask
 
 #: the task names, in the paper's order (plant insertion, grape picking, screw tightening)
 TaskName = Literal["plant", "grape", "screw"]
@@ -33,9 +33,9 @@ class TaskKind:
     """The classes of one task: the task, its scripted expert, and ``build(**config)`` (an instance of the
     task, ``config`` overriding fields of its config class)."""
 
-    task: type[Task]
+    task: type[SimTask]
     expert: type[Expert]
-    build: Callable[..., Task]
+    build: Callable[..., SimTask]
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ class TaskEntry:
             raise RuntimeError(f"task '{self.name}' is registered with {kind.task.__name__}, {kind.expert.__name__}")
         return kind
 
-    def make_task(self, **config: Any) -> Task:
+    def make_task(self, **config: Any) -> SimTask:
         """A task instance; ``config`` overrides fields of its config class."""
         return self.kind().build(**config)
 
@@ -101,8 +101,8 @@ def task_entry(name: str) -> TaskEntry:
     raise ConfigurationError(f"unknown task '{name}' (expected one of {', '.join(TASK_NAMES)})")
 
 
-def make_task(name: str, **config: Any) -> Task:
-    """The :class:`~sim.tasks.base.Task` called ``name``; ``config`` overrides fields of its config class."""
+def make_task(name: str, **config: Any) -> SimTask:
+    """The :class:`~sim.tasks.base.SimTask` called ``name``; ``config`` overrides fields of its config class."""
     return task_entry(name).make_task(**config)
 
 

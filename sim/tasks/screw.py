@@ -32,9 +32,9 @@ from sim.models.umi import SceneFragment
 from sim.tasks import physics as ph
 from sim.tasks.base import (
     FloatArray,
-    Outcome,
-    Task,
+    SimTask,
     TaskConfig,
+    TaskOutcome,
     TaskState,
     grasp_state,
     jitter,
@@ -86,7 +86,7 @@ class _ScrewState(TaskState):
     free_since_s: float | None = None
 
 
-class ScrewTask(Task):
+class ScrewTask(SimTask):
     """The screw tightening task (see the module docstring)."""
 
     name = "screw"
@@ -217,7 +217,7 @@ class ScrewTask(Task):
         st = self.state
         return math.degrees(st.max_angle_rad) >= st.params["tight_deg"] + self.config.tight_margin_deg
 
-    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome | None:
+    def check(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome | None:
         c, st = self.config, self.state
         t = float(data.time)
         if st.failure is not None:
@@ -233,20 +233,20 @@ class ScrewTask(Task):
             return None
         turned = math.degrees(st.max_angle_rad)
         if self.is_tight():
-            return Outcome(
+            return TaskOutcome(
                 True, None, f"tight at {turned:.0f} deg (tight angle {st.params['tight_deg']:.0f}), released"
             )
-        return Outcome(
+        return TaskOutcome(
             False, "not_tight", f"released at {turned:.0f} deg before the tight angle {st.params['tight_deg']:.0f}"
         )
 
-    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> Outcome:
+    def timeout_outcome(self, model: mujoco.MjModel, data: mujoco.MjData) -> TaskOutcome:
         recorded = self.recorded_failure()
         if recorded is not None:
             return recorded
         if not self.is_tight():
-            return Outcome(False, "not_tight", "time ran out before the screw was tight")
-        return Outcome(False, "timeout", "the screw is tight but the gripper did not let go")
+            return TaskOutcome(False, "not_tight", "time ran out before the screw was tight")
+        return TaskOutcome(False, "timeout", "the screw is tight but the gripper did not let go")
 
     def privileged(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, Any]:
         st = self.state
