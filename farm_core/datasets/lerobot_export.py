@@ -32,7 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from farm_core.datasets.schema import Stats
-from farm_core.datasets.store import Dataset, open_dataset
+from farm_core.datasets.store import DatasetStore, open_dataset
 from farm_core.errors import ConfigurationError, DataError
 
 CODEBASE_VERSION = "v3.0"
@@ -157,7 +157,7 @@ def _write_video(path: Path, frames: npt.NDArray[np.uint8], fps: float, cfg: Exp
 def export_lerobot(dataset: str | Path, out: str | Path, config: ExportConfig | None = None) -> dict[str, Any]:
     """Write the LeRobotDataset v3.0 layout of ``dataset`` into ``out``; returns a summary."""
     cfg = config or ExportConfig()
-    ds: Dataset = open_dataset(dataset)
+    ds: DatasetStore = open_dataset(dataset)
     out_path = Path(out)
     dst = out_path.resolve()
     for src in {Path(dataset).resolve(), Path(ds.path).resolve()}:  # the folder named and the store in it
@@ -222,7 +222,7 @@ class _FrameIndex:
         return (("timestamp", self.timestamp), ("frame_index", self.frame_index), ("episode_index", self.episode_index))
 
 
-def _frame_index(ds: Dataset, fps: float) -> _FrameIndex:
+def _frame_index(ds: DatasetStore, fps: float) -> _FrameIndex:
     """The :class:`_FrameIndex` of ``ds`` at ``fps`` frames per second."""
     starts = ds.episode_starts()
     ends = ds.episode_ends
@@ -238,7 +238,7 @@ def _frame_index(ds: Dataset, fps: float) -> _FrameIndex:
 
 
 def _features_json(
-    ds: Dataset, image_keys: list[str], vector_keys: list[str], fps: float, cfg: ExportConfig
+    ds: DatasetStore, image_keys: list[str], vector_keys: list[str], fps: float, cfg: ExportConfig
 ) -> dict[str, Any]:
     """``info.json``'s ``features``: images as videos, vectors as float32 with their names, then the
     bookkeeping scalars."""
@@ -261,7 +261,7 @@ def _features_json(
 
 
 def _write_data(
-    ds: Dataset, root: Path, vector_keys: list[str], idx: _FrameIndex
+    ds: DatasetStore, root: Path, vector_keys: list[str], idx: _FrameIndex
 ) -> dict[str, npt.NDArray[np.float32]]:
     """Write ``data/chunk-000/file-000.parquet`` (one row per frame: the vectors and the bookkeeping
     columns); returns the vectors as float32, loaded once for the per-episode statistics."""
@@ -320,7 +320,7 @@ def _episode_index_columns(
 
 
 def _episode_stats_columns(
-    ds: Dataset,
+    ds: DatasetStore,
     image_keys: list[str],
     vectors: dict[str, npt.NDArray[np.float32]],
     idx: _FrameIndex,
@@ -349,7 +349,7 @@ def _episode_stats_columns(
 
 
 def _write_episodes(
-    ds: Dataset,
+    ds: DatasetStore,
     root: Path,
     task: str,
     image_keys: list[str],
@@ -366,7 +366,7 @@ def _write_episodes(
     pq.write_table(pa.table(ep_cols), root / ep_rel)
 
 
-def _write_stats(ds: Dataset, root: Path, keys: list[str], idx: _FrameIndex) -> None:
+def _write_stats(ds: DatasetStore, root: Path, keys: list[str], idx: _FrameIndex) -> None:
     """Write ``meta/stats.json``: the whole dataset's statistics (images per channel as (3, 1, 1)), the
     features' from the store, the bookkeeping columns' computed here."""
     n = ds.n_steps
@@ -381,7 +381,7 @@ def _write_stats(ds: Dataset, root: Path, keys: list[str], idx: _FrameIndex) -> 
 
 
 def _write_info(
-    ds: Dataset, root: Path, task: str, features: dict[str, Any], has_videos: bool, fps: float, cfg: ExportConfig
+    ds: DatasetStore, root: Path, task: str, features: dict[str, Any], has_videos: bool, fps: float, cfg: ExportConfig
 ) -> None:
     """Write ``meta/info.json``: version, totals, path templates, features, and FARM's own provenance
     under ``farm``."""
@@ -404,7 +404,7 @@ def _write_info(
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
 
 
-def _export_into(ds: Dataset, root: Path, fps: float, cfg: ExportConfig) -> dict[str, Any]:
+def _export_into(ds: DatasetStore, root: Path, fps: float, cfg: ExportConfig) -> dict[str, Any]:
     """Write every file of the export of ``ds`` under ``root`` (data, videos, tasks, episodes, stats, info);
     returns the summary without its ``path``."""
     idx = _frame_index(ds, fps)

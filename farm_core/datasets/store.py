@@ -245,7 +245,7 @@ def write_dataset(
 
 
 @dataclass
-class Dataset:
+class DatasetStore:
     """An opened store: metadata plus lazy access to the arrays."""
 
     path: Path
@@ -289,7 +289,7 @@ class Dataset:
         return {n: np.asarray(self.array(n)[start:end]) for n in self.features}
 
 
-def open_dataset(path: str | Path) -> Dataset:
+def open_dataset(path: str | Path) -> DatasetStore:
     """Open a dataset directory (or its ``dataset.zarr``) read-only and validate its layout."""
     sp = store_path(path)
     if not sp.is_dir():
@@ -314,7 +314,7 @@ def open_dataset(path: str | Path) -> Dataset:
         n = data[name].shape[0]
         if ends.size and n != int(ends[-1]):
             raise DataError(f"{sp}: data/{name} has {n} steps but episode_ends says {int(ends[-1])}")
-    return Dataset(
+    return DatasetStore(
         path=sp,
         variant=str(attrs["variant"]),
         features=features,

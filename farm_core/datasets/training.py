@@ -30,7 +30,7 @@ import torch
 from torch.utils.data import Dataset as TorchDataset
 
 from farm_core.datasets.schema import ACTION, STATE, FeatureSpec, Stats
-from farm_core.datasets.store import Dataset, open_dataset
+from farm_core.datasets.store import DatasetStore, open_dataset
 from farm_core.errors import ConfigurationError
 
 log = logging.getLogger(__name__)
@@ -64,7 +64,7 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
     ) -> None:
         if obs_horizon < 1 or action_horizon < 1:
             raise ConfigurationError("obs_horizon and action_horizon must be >= 1")
-        self.store: Dataset = open_dataset(path)
+        self.store: DatasetStore = open_dataset(path)
         if ACTION not in self.store.features:
             raise ConfigurationError(f"dataset {self.store.path} has no '{ACTION}' feature")
         self.obs_horizon = obs_horizon
