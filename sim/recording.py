@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from farm_core.errors import ConfigurationError, FarmError
-from farm_core.eval.episode import Episode, EpisodeHook, EpisodeLimits, EpisodeLoop, StopFlag
+from farm_core.eval.episode import EpisodeHook, EpisodeLimits, EpisodeLoop, EpisodeRun, StopFlag
 from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderConfig
 from farm_core.recording.summary import episode_summary
 from farm_core.rig import Rig, load_rig_config
@@ -176,7 +176,7 @@ class ExpertRecording:
             episode_id=episode_id,
         )
 
-    def run(self, stop: StopFlag | None = None) -> Episode:
+    def run(self, stop: StopFlag | None = None) -> EpisodeRun:
         """Let the expert act until the episode ends (see the class docstring); ``stop`` replaces the
         stop signal given at construction."""
         if stop is not None:

@@ -10,7 +10,7 @@ One step: ``action = agent.act(obs, info)``, every hook's :meth:`EpisodeHook.bef
 episode when the environment terminated or truncated it, when the stop signal is set (``stopped``),
 after ``max_steps`` steps, or once ``max_time_s`` of the environment's time (``info["time_s"]``, else
 ``info["t_s"]``, counted from the reset) has passed (``timed_out``). An exception of a type in ``catch``
-(a safety stop, say) ends the episode too and is kept in :attr:`Episode.error`.
+(a safety stop, say) ends the episode too and is kept in :attr:`EpisodeRun.error`.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class EpisodeLimits:
 
 
 @dataclass
-class Episode:
+class EpisodeRun:
     """How an episode went: the last observation and info, the steps taken, and what ended it."""
 
     seed: int | None
@@ -154,9 +154,9 @@ class EpisodeLoop(Generic[EnvT]):
         self.limits = limits or EpisodeLimits()
         self.stop = stop
         self.catch = catch
-        self.episode: Episode | None = None
+        self.episode: EpisodeRun | None = None
 
-    def start(self, seed: int | None) -> Episode:
+    def start(self, seed: int | None) -> EpisodeRun:
         """Reset the environment (``seed``) and the agent; the episode to :meth:`run`."""
         obs, info = self.env.reset(seed=seed)
         self.agent.reset(self.env, obs)
@@ -165,10 +165,10 @@ class EpisodeLoop(Generic[EnvT]):
         t0 = info_time_s(info)
         if self.limits.max_time_s is not None and t0 is None:
             raise ConfigurationError("a time limit needs an environment whose info holds 'time_s' or 't_s'")
-        self.episode = Episode(seed=seed, obs=obs, info=info, start_time_s=t0 or 0.0)
+        self.episode = EpisodeRun(seed=seed, obs=obs, info=info, start_time_s=t0 or 0.0)
         return self.episode
 
-    def _should_end(self, ep: Episode) -> bool:
+    def _should_end(self, ep: EpisodeRun) -> bool:
         if ep.done:
             return True
         if self.stop is not None and self.stop.is_set():
@@ -183,7 +183,7 @@ class EpisodeLoop(Generic[EnvT]):
             return True
         return False
 
-    def _step(self, ep: Episode) -> None:
+    def _step(self, ep: EpisodeRun) -> None:
         action = self.agent.act(ep.obs, ep.info)
         for hook in self.hooks:
             hook.before_step(action)
@@ -193,7 +193,7 @@ class EpisodeLoop(Generic[EnvT]):
         for hook in self.hooks:
             hook.after_step(obs, info)
 
-    def run(self) -> Episode:
+    def run(self) -> EpisodeRun:
         """Step the started episode until it ends; returns it."""
         ep = self.episode
         if ep is None:
@@ -216,7 +216,7 @@ def run_episode(
     limits: EpisodeLimits | None = None,
     stop: StopFlag | None = None,
     catch: tuple[type[BaseException], ...] = (),
-) -> Episode:
+) -> EpisodeRun:
     """One episode of ``agent`` in ``env`` from ``env.reset(seed=seed)`` (see :class:`EpisodeLoop`)."""
     loop = EpisodeLoop(env, agent, hooks, limits, stop, catch)
     loop.start(seed)
