@@ -71,15 +71,17 @@ def disconnect_sensors(rig: Rig) -> None:
             dev.disconnect()
 
 
-def derived_streams(rig: Rig, no_force: bool, no_width: bool, missing: list[str]) -> list[DerivedStream]:
-    """FEATS force and ArUco width streams of a simulated rig where available; what is not is appended to
-    ``missing``."""
+def derived_streams(
+    rig: Rig, no_force: bool, no_width: bool, missing: list[str], feats_device: str | None = None
+) -> list[DerivedStream]:
+    """FEATS force (its estimator on ``feats_device``, None: farm_core's default) and ArUco width streams of
+    a simulated rig where available; what is not is appended to ``missing``."""
     from farm_core.recording.derived import aruco_width_stream, feats_force_stream
 
     out: list[DerivedStream] = []
     if not no_force:
         try:
-            out.append(feats_force_stream(sensor=rig.tactile))
+            out.append(feats_force_stream(sensor=rig.tactile, device=feats_device))
         except FarmError as err:
             missing.append(f"force: {err}")
     if not no_width and rig.camera is not None:

@@ -47,7 +47,7 @@ from app.live.runtime_view import RigOnlyRuntime
 from app.live.streams import IMAGE_STREAMS
 from app.live.view import LiveView
 from farm_core.errors import CommunicationError
-from farm_core.force.estimator import FEATS_DEVICE_ENV, default_threads, feats_device
+from farm_core.force.estimator import default_threads, feats_device
 
 #: the targets of issue 9 (one client, each image stream)
 TARGET_FPS = 25.0
@@ -200,8 +200,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the bench as ``args`` (:func:`add_arguments`) say; returns the report (see the module docstring)."""
     if args.feats_device is not None:
         feats_device(args.feats_device)  # a bad name fails here, before the simulation starts
-        # the process-wide choice, so that the view's estimator and the recorder's are one
-        os.environ[FEATS_DEVICE_ENV] = args.feats_device
     proc = psutil.Process()
     progress(f"scripted expert demonstrating '{args.task}' in real time")
     demo = ExpertDemo(args.task, args.camera_width, args.camera_height).start()
@@ -224,6 +222,7 @@ def _view_config(args: argparse.Namespace) -> LiveViewConfig:
         port=args.port or 0,
         use_feats=not args.no_feats,
         feats_threads=args.feats_threads,
+        feats_device=args.feats_device,
         **({} if args.resend_unchanged is None else {"resend_unchanged": args.resend_unchanged}),
         **({} if args.thread_nice is None else {"thread_nice": args.thread_nice}),
         **({} if args.flush_images is None else {"flush_images": args.flush_images}),
@@ -249,7 +248,8 @@ def _measure_view(
         deadline = time.monotonic() + 180.0
         while "while FEATS loads" in view.force_source.detail and time.monotonic() < deadline:
             time.sleep(0.5)  # measure one force path, not the switch from ground truth to FEATS
-        recording = BenchRecording(rig, args.task) if args.record else None
+        # the view's and the recorder's estimator on the same device: the process's one shared estimator
+        recording = BenchRecording(rig, args.task, feats_device=args.feats_device) if args.record else None
         # the recorder's threads are the recording's cost, not the view's: counted on their own
         recorder_ids = recorder_thread_ids() if recording is not None else set()
         window = _measure_window(args.seconds, proc, demo, view, recording, not_view | recorder_ids, recorder_ids)

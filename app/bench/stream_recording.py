@@ -12,18 +12,20 @@ from sim.recording import derived_streams
 
 
 class BenchRecording:
-    """The demonstration recorded while it streams, as the lab does (thread mode, the derived streams on)."""
+    """The demonstration recorded while it streams, as the lab does (thread mode, the derived streams on);
+    the FEATS estimator on ``feats_device`` (None: farm_core's default)."""
 
-    def __init__(self, rig: Any, task: str) -> None:
+    def __init__(self, rig: Any, task: str, feats_device: str | None = None) -> None:
         from farm_core.recording import Recorder, RecorderConfig
 
         self.missing: list[str] = []
+        self.feats_device = feats_device
         self.root = Path(tempfile.mkdtemp(prefix="farm-bench-stream-"))
         self.recorder = Recorder(
             rig,
             self.root,
             RecorderConfig(required=("camera", "tactile", "pose"), record_arm=False),
-            derived=derived_streams(rig, False, False, self.missing),
+            derived=derived_streams(rig, False, False, self.missing, feats_device=feats_device),
         )
         self.recorder.start(task=task, operator="bench stream")
 
@@ -32,7 +34,7 @@ class BenchRecording:
         """The recorder's FEATS estimator (the process's shared one for the rig's tactile sensor)."""
         from farm_core.force.pipeline import TactileForcePipeline
 
-        return TactileForcePipeline.for_sensor(self.recorder.rig.tactile).estimator
+        return TactileForcePipeline.for_sensor(self.recorder.rig.tactile, device=self.feats_device).estimator
 
     def abandon(self) -> None:
         """Discard an episode still open and remove the folder (nothing to do after :meth:`finish`)."""

@@ -58,13 +58,19 @@ class TactileForcePipeline:
 
     @classmethod
     def for_sensor(
-        cls, sensor: Any, weights: str | Path = SIM_WEIGHTS, threads: int | None = None, raw: bool = False
+        cls,
+        sensor: Any,
+        weights: str | Path = SIM_WEIGHTS,
+        threads: int | None = None,
+        raw: bool = False,
+        device: str | None = None,
     ) -> TactileForcePipeline:
         """The pipeline for the frames of ``sensor`` (a :class:`~farm_core.devices.interfaces.TactileSensor`,
-        or None): the process's shared estimator for ``weights``, registering the marker shear to the
-        sensor's own no-contact pattern when the rig gives it one (``marker_reference``)."""
+        or None): the process's shared estimator for ``weights`` on ``device`` (None: see
+        :func:`~farm_core.force.estimator.feats_device`), registering the marker shear to the sensor's own
+        no-contact pattern when the rig gives it one (``marker_reference``)."""
         reference = getattr(sensor, "marker_reference", None)
-        return cls(shared_estimator(weights, threads=threads, marker_reference=reference), raw=raw)
+        return cls(shared_estimator(weights, threads=threads, marker_reference=reference, device=device), raw=raw)
 
     def __call__(self, frame: TactileFrame) -> TactileForce:
         return self.process_batch([frame])[0]

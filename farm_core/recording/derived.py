@@ -16,18 +16,21 @@ from farm_core.errors import CalibrationError, ConfigurationError
 from farm_core.recording.recorder_config import DerivedStream
 
 
-def feats_force_stream(pipeline: Any | None = None, sensor: Any | None = None) -> DerivedStream:
+def feats_force_stream(
+    pipeline: Any | None = None, sensor: Any | None = None, device: str | None = None
+) -> DerivedStream:
     """``/tactile/force`` + ``/tactile/force_total`` from every tactile frame with an image.
 
-    ``pipeline``: a :class:`farm_core.force.pipeline.TactileForcePipeline` (default: the shipped estimator,
-    with the marker reference of ``sensor``, the rig's tactile sensor, when it has one).
+    ``pipeline``: a :class:`farm_core.force.pipeline.TactileForcePipeline` (default: the shipped estimator
+    on ``device``, None meaning :func:`farm_core.force.estimator.feats_device`'s default, with the marker
+    reference of ``sensor``, the rig's tactile sensor, when it has one).
     Raises :class:`ConfigurationError` when the force package or its weights are not available.
     """
     if pipeline is None:
         try:
             from farm_core.force.pipeline import TactileForcePipeline
 
-            pipeline = TactileForcePipeline.for_sensor(sensor)
+            pipeline = TactileForcePipeline.for_sensor(sensor, device=device)
         except (ImportError, FileNotFoundError, OSError) as err:
             raise ConfigurationError(
                 f"FEATS force estimator unavailable ({err}): train or install its weights"

@@ -4,6 +4,7 @@ counts what the live view delivers."""
 from __future__ import annotations
 
 import argparse
+import os
 
 import pytest
 
@@ -12,7 +13,7 @@ from app.bench import viser_client
 from app.bench.expert_demo import ExpertDemo
 from app.live.streams import IMAGE_STREAMS
 from farm_core.errors import CommunicationError, DeviceError
-from farm_core.force.estimator import feats_device
+from farm_core.force.estimator import FEATS_DEVICE_ENV, feats_device
 
 
 def _args(**overrides: object) -> argparse.Namespace:
@@ -75,6 +76,15 @@ def test_stream_bench_while_recording_estimates_each_frame_once() -> None:
     assert res["recorder_threads_cpu_cores"] > 0
     by_name = sum(v for k, v in res["thread_cpu_cores"].items() if k.startswith("rec-"))
     assert abs(res["recorder_threads_cpu_cores"] - by_name) < 0.01  # the threads named rec-*, whatever they are
+
+
+def test_stream_bench_runs_feats_on_the_device_it_is_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--feats-device`` reaches the view's and the recorder's estimator as an argument: the process's
+    environment is left as it was."""
+    monkeypatch.delenv(FEATS_DEVICE_ENV, raising=False)
+    res = stream_bench.run(_args(seconds=1.0, record=True, feats_device="cpu"))
+    assert res["feats_device"] == "cpu" and res["force_source"].startswith("FEATS estimate")
+    assert FEATS_DEVICE_ENV not in os.environ
 
 
 def test_stream_bench_fails_when_the_demonstration_stops(monkeypatch: pytest.MonkeyPatch) -> None:
