@@ -108,6 +108,12 @@ class WindowDataset(TorchDataset[dict[str, torch.Tensor]]):
     def __len__(self) -> int:
         return int(self.store.n_steps) if self._index is None else len(self._index)
 
+    def sample_episode_lengths(self) -> list[int]:
+        """The steps of each episode the samples come from, in sample order (samples run episode by
+        episode, step by step)."""
+        chosen = np.unique(self._ep_of_step if self._index is None else self._ep_of_step[self._index])
+        return [int(self._ends[e] - self._starts[e]) for e in chosen]
+
     def _take(self, name: str, idx: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
         arr = self._arrays[name]
         if isinstance(arr, np.ndarray):

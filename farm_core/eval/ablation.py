@@ -27,13 +27,16 @@ def _curve(run: Mapping[str, Any], step: int) -> str:
 
 def ablation_table(doc: Mapping[str, Any]) -> str:
     """Markdown: one row per run (its change, time per step, held-out chunk error at 500/1000/2000/4000
-    steps) and the rollouts of the candidates that were rolled out."""
+    steps, image following of its last checkpoint where measured) and the rollouts of the candidates that
+    were rolled out."""
     lines = [
-        "| run | change | s / step | chunk error (cm) at 500 | at 1000 | at 2000 | at 4000 |",
-        "|---|---|---|---|---|---|---|",
+        "| run | change | s / step | chunk error (cm) at 500 | at 1000 | at 2000 | at 4000 | image following |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["runs"]:
         cells = [_curve(r, s) for s in CURVE_STEPS]
+        follow = r.get("image_following")
+        cells.append("—" if follow is None else f"{follow['slope']:.2f}")
         lines.append(f"| {r['run']} | {r['change']} | {r['step_s_median']:.2f} | " + " | ".join(cells) + " |")
     lines += [
         "",

@@ -59,6 +59,7 @@ from farm_core.policy.distributed import (
     wrap_data_parallel,
 )
 from farm_core.policy.ema import EMA
+from farm_core.policy.image_following import image_following
 from farm_core.policy.relative import policy_stats
 from farm_core.policy.validation import chunk_error
 from farm_core.previous_runs import PREVIOUS_RUNS_DIR, archive_outputs
@@ -447,6 +448,10 @@ class Trainer:
             return
         err = chunk_error(self.ema_policy, self.val_dataset)
         record.update({f"val_chunk_{k}": v for k, v in err.to_dict().items()})
+        lengths = getattr(self.val_dataset, "sample_episode_lengths", None)
+        follow = image_following(self.ema_policy, self.val_dataset, lengths()) if callable(lengths) else None
+        if follow is not None:
+            record.update({f"val_image_following_{k}": v for k, v in follow.to_dict().items()})
 
     def run(
         self,

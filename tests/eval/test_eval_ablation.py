@@ -14,7 +14,13 @@ DOC = {
     "timing": "one thread",
     "runs": [
         {"run": "X", "change": "base", "step_s_median": 0.25, "held_out_chunk_error": [{"step": 1000, "mean_cm": 2.5}]},
-        {"run": "Y", "change": "x0", "step_s_median": 0.4, "held_out_chunk_error": [{"step": 500, "mean_cm": 0.77}]},
+        {
+            "run": "Y",
+            "change": "x0",
+            "step_s_median": 0.4,
+            "held_out_chunk_error": [{"step": 500, "mean_cm": 0.77}],
+            "image_following": {"slope": 0.374, "implied_mm": 10.8, "n_pairs": 144},
+        },
     ],
     "rollouts": {"Y@1000": {"n": 10, "seed": 5000, "success_rate": 0.3, "failures": {"timeout": 7}, "latency_s": 0.12}},
 }
@@ -28,7 +34,8 @@ def test_the_table_is_written_between_the_markers_from_the_record(tmp_path: Path
     assert main([str(record), str(doc)]) == 0
     text = doc.read_text()
     assert text.startswith("intro\n") and text.endswith(f"{END}\noutro\n") and "stale" not in text
-    assert "| X | base | 0.25 | — | 2.50 | — | — |" in text and "| Y | x0 | 0.40 | 0.77 | — | — | — |" in text
+    assert "| X | base | 0.25 | — | 2.50 | — | — | — |" in text
+    assert "| Y | x0 | 0.40 | 0.77 | — | — | — | 0.37 |" in text
     assert "| Y@1000 | 5000+ | 10 | 30 % | timeout 7 | 0.12 |" in text
 
 
