@@ -80,6 +80,9 @@ class PolicyConfig(_Frozen):
     #: condition on the observed x, y, z relative to the current one (the past steps' motion) instead of the
     #: absolute position: where to go must then come from the images (farm_core.policy.relative)
     relative_position_state: bool = False
+    #: probability that a training window's observed x, y, z are hidden from the policy (set to the middle
+    #: of their normalised range), so that where to go has to come from the images too (0: never)
+    position_state_dropout: float = 0.0
     #: standard deviation of the sampler's starting noise at inference (1: DDIM from a standard normal as
     #: trained; 0: from its mean, so that one observation always gives one chunk and consecutive chunks do
     #: not jump between samples of a broad distribution; the noise of training is unchanged)
@@ -99,6 +102,8 @@ class PolicyConfig(_Frozen):
             raise ValueError(f"horizon ({self.horizon}) must be a multiple of {factor} (2^(len(down_dims)-1))")
         if any(d % self.n_groups for d in self.down_dims):
             raise ValueError(f"every down dim {self.down_dims} must be divisible by n_groups ({self.n_groups})")
+        if not 0.0 <= self.position_state_dropout < 1.0:
+            raise ValueError("position_state_dropout must be in [0, 1)")
         if not 0.0 <= self.inference_noise_scale <= 1.0:
             raise ValueError("inference_noise_scale must be in [0, 1]")
         if self.kernel_size % 2 != 1:

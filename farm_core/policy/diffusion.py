@@ -23,7 +23,7 @@ from farm_core.datasets.schema import ACTION, STATE, Stats
 from farm_core.errors import DataError
 from farm_core.policy.config import PolicyConfig
 from farm_core.policy.normalize import Normalizer
-from farm_core.policy.relative import RELATIVE_ACTION, RELATIVE_STATE, RelativePositions
+from farm_core.policy.relative import RELATIVE_ACTION, RELATIVE_STATE, RelativePositions, position_indices
 from farm_core.policy.unet import ConditionalUnet1d
 from farm_core.policy.vision import RgbEncoder
 
@@ -164,7 +164,18 @@ class DiffusionPolicy(nn.Module):
                 f"the policy needs {cfg.horizon} and {cfg.n_obs_steps}: build the WindowDataset with those"
             )
         nb = self.normalize_batch(batch)
+        if self.training and cfg.position_state_dropout > 0:
+            nb[STATE] = self._drop_positions(nb[STATE], cfg.position_state_dropout)
         return nb, self.global_conditioning(nb)
+
+    def _drop_positions(self, state_norm: Tensor, p: float) -> Tensor:
+        """Normalised ``state (B, n_obs, D)`` with x, y, z zeroed (mid-range) in each window with
+        probability ``p``."""
+        cols = position_indices(self.config.state_names, "state")
+        hide = torch.rand(state_norm.shape[0], device=state_norm.device) < p
+        mask = torch.zeros(state_norm.shape[0], 1, state_norm.shape[-1], dtype=torch.bool, device=state_norm.device)
+        mask[:, :, cols] = hide[:, None, None]
+        return state_norm.masked_fill(mask, 0.0)
 
     def _denoising_loss(
         self,
