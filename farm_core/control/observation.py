@@ -38,7 +38,8 @@ class ForceEstimate:
     grid_n: FloatArray | None = None
 
 
-ForceEstimator = Callable[[TactileFrame], ForceEstimate]
+#: what turns one tactile frame into a force estimate (FEATS on its image, or the ground truth)
+ForceEstimateFn = Callable[[TactileFrame], ForceEstimate]
 
 
 def ground_truth_force(frame: TactileFrame) -> ForceEstimate:

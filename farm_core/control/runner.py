@@ -41,7 +41,7 @@ from farm_core.control.actions import ActionLayout, ChunkPolicy
 from farm_core.control.dual_mode import DualModeController
 from farm_core.control.observation import (
     ForceEstimate,
-    ForceEstimator,
+    ForceEstimateFn,
     ObservationBuilder,
     RigSnapshot,
     ground_truth_force,
@@ -68,7 +68,7 @@ class PolicyRunner:
         policy: ChunkPolicy,
         layout: ActionLayout,
         observe: ObservationBuilder,
-        force_estimator: ForceEstimator = ground_truth_force,
+        force_estimator: ForceEstimateFn = ground_truth_force,
         controller: DualModeController | None = None,
         config: RunnerConfig | None = None,
         safety: SafetyLimits | None = None,
