@@ -49,7 +49,20 @@ def ablation_table(doc: Mapping[str, Any]) -> str:
         seeds = "—" if ro.get("seed") is None else f"{ro['seed']}+"
         lines.append(f"| {name} | {seeds} | {ro['n']} | {100 * ro['success_rate']:.0f} % | {fails} | {lat} |")
     lines += ["", f"Timing: {doc['timing']}."]
+    if "bench" in doc:
+        lines += ["", _bench_line(doc["bench"])]
     return "\n".join(lines)
+
+
+def _bench_line(bench: Mapping[str, Any]) -> str:
+    """One sentence: both presets' training step (batch 32) and chunk from one ``farm bench policy`` run."""
+    ours, other = bench["ours"], bench["against"]
+
+    def fig(r: Mapping[str, Any]) -> str:
+        step, chunk = r["train_step_s_b32"], r["chunk_ms"]
+        return f"`{r['preset']}` {step:.2f} s per training step at batch 32, {chunk:.0f} ms per chunk"
+
+    return f"Both presets in one run (`{bench['command']}`, {bench['machine']}): {fig(ours)}; {fig(other)}."
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,6 +23,12 @@ DOC = {
         },
     ],
     "rollouts": {"Y@1000": {"n": 10, "seed": 5000, "success_rate": 0.3, "failures": {"timeout": 7}, "latency_s": 0.12}},
+    "bench": {
+        "command": "farm bench policy --preset cpu --against paper",
+        "machine": "M",
+        "ours": {"preset": "cpu", "train_step_s_b32": 0.218, "chunk_ms": 99.9},
+        "against": {"preset": "paper", "train_step_s_b32": 6.87, "chunk_ms": 964.9},
+    },
 }
 
 
@@ -37,6 +43,7 @@ def test_the_table_is_written_between_the_markers_from_the_record(tmp_path: Path
     assert "| X | base | 0.25 | — | 2.50 | — | — | — |" in text
     assert "| Y | x0 | 0.40 | 0.77 | — | — | — | 0.37 |" in text
     assert "| Y@1000 | 5000+ | 10 | 30 % | timeout 7 | 0.12 |" in text
+    assert "`cpu` 0.22 s per training step at batch 32, 100 ms per chunk; `paper` 6.87 s" in text
 
 
 def test_a_document_without_markers_is_left_alone(tmp_path: Path) -> None:
