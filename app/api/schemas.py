@@ -12,6 +12,8 @@ from sim.tasks.registry import ExpertPolicy, TaskName
 VariantName = Literal["farm", "force-aware", "tactile-aware", "vision-only"]
 PolicyName = Literal["checkpoint", ExpertPolicy]
 OutcomeName = Literal["success", "failure"]
+#: what went wrong in a failed rollout, as the operator labels it
+FailureKind = Literal["crushed", "slipped", "missed", "timeout", "other"]
 Name = Field(min_length=1, max_length=256)
 #: a database id (positive, fits every backend's INTEGER)
 DbId = Annotated[int, Field(ge=1, le=2**31 - 1)]
@@ -271,6 +273,17 @@ class RolloutOut(Orm):
 class RolloutLabel(Input):
     outcome: OutcomeName | None = Field(description="manual label; null falls back to the automatic outcome")
     notes: str | None = Field(default=None, max_length=10_000)
+    failure: FailureKind | None = Field(default=None, description="what went wrong (with outcome 'failure' only)")
+
+
+class OperatorStatusOut(BaseModel):
+    """Where a deployment run on a hardware rig stands, for the operator."""
+
+    run_id: int
+    phase: Literal["idle", "moving_to_start", "waiting_for_scene", "rolling_out", "saving"]
+    index: int | None = Field(description="the rollout in progress (0-based)")
+    message: str | None
+    last_rollout: dict[str, Any] | None = Field(description="how the last rollout ended: failure code, reason, episode")
 
 
 class RunMetricsOut(BaseModel):

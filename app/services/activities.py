@@ -48,6 +48,11 @@ class StopSignal(threading.Event):
         self.set()
 
 
+class RolloutNotStartedError(Exception):
+    """Raised by a rollout function when the run stopped before its rollout began (the operator never said
+    the scene was ready): the run ends as stopped and no rollout is reported."""
+
+
 @dataclass(frozen=True)
 class RecordingRequest:
     """What to record: episode ``episode_id`` of ``task`` into ``episode_dir``.

@@ -268,10 +268,14 @@ def _checkpoint_rollout(request: RolloutRequest, index: int, stop: StopSignal) -
 
 
 def default_rollout_check(rig: Rig, request: RolloutRequest) -> None:
-    """What :func:`default_rollout` needs, checked before a run starts: a simulated rig, and the run's
+    """What :func:`default_rollout` needs, checked before a run starts: on a hardware rig what
+    :func:`app.services.hardware_deployment.check_hardware_rollout` checks; in simulation the run's
     checkpoint folder (policy ``checkpoint``) still on disk."""
     if not rig.is_sim:
-        raise UnavailableError("rollouts on the real rig need the deployment runner (not wired in this build)")
+        from app.services.hardware_deployment import check_hardware_rollout
+
+        check_hardware_rollout(rig, request)  # a hardware rig: the operator-paced runs of that module
+        return
     expert = request.policy in EXPERT_POLICIES
     if not expert and (request.checkpoint_path is None or not Path(request.checkpoint_path).is_dir()):
         raise UnavailableError(
@@ -281,8 +285,13 @@ def default_rollout_check(rig: Rig, request: RolloutRequest) -> None:
 
 
 def default_rollout(rig: Rig, request: RolloutRequest, index: int, stop: StopSignal) -> RolloutResult:
-    """One rollout of the run's policy (simulation: in a fresh task world with automatic success)."""
+    """One rollout of the run's policy (simulation: in a fresh task world with automatic success; a hardware
+    rig: on the rig, paced by the operator, see :mod:`app.services.hardware_deployment`)."""
     default_rollout_check(rig, request)
+    if not rig.is_sim:
+        from app.services.hardware_deployment import hardware_rollout
+
+        return hardware_rollout(rig, request, index, stop)
     try:
         if request.policy in EXPERT_POLICIES:
             return _expert_rollout(request, index, stop)

@@ -28,6 +28,7 @@ from app.services.activities import (
     EpisodeFiles,
     RecorderSession,
     RecordingRequest,
+    RolloutNotStartedError,
     RolloutRequest,
     RolloutResult,
     StopSignal,
@@ -260,6 +261,10 @@ class RigRuntime:
                 self._state = RuntimeState.estopped
                 self._message = reason
             self._estop_at_ns = time.monotonic_ns()
+        for sig in (rec.stop if rec else None, ro.stop if ro else None):
+            if sig is not None:
+                sig.emergency_at_ns = time.monotonic_ns()
+                sig.set()  # first, so that no control tick in flight sends the stopped arm a new target
         self._make_safe()
         # activities in worlds of their own (expert episodes, simulated rollouts) make those safe too
         for sig in (rec.stop if rec else None, ro.stop if ro else None):
@@ -468,7 +473,10 @@ class RigRuntime:
                     status = "stopped"
                     break
                 ro.index = i
-                result = self.adapters.rollout(rig, ro.request, i, ro.stop)
+                try:
+                    result = self.adapters.rollout(rig, ro.request, i, ro.stop)
+                except RolloutNotStartedError:
+                    break  # stopped while it waited for the operator: nothing to report
                 on_rollout(result)
                 self._emit("rollout", run_id=ro.request.run_id, index=i, success=result.success)
             if ro.stop.is_set():

@@ -203,16 +203,49 @@ class RunService:
                 raise NotFoundError(f"rollout {rollout_id} does not exist")
             return r
 
-    def label_rollout(self, actor: str, rollout_id: int, outcome: str | None, notes: str | None) -> Rollout:
+    def label_rollout(
+        self, actor: str, rollout_id: int, outcome: str | None, notes: str | None, failure: str | None = None
+    ) -> Rollout:
+        """The operator's label: ``outcome`` (success, failure or None for the automatic one), an optional
+        ``notes`` and, for a failure, its kind (``crushed``, ``slipped``, ``missed``, ``timeout``, ``other``)."""
+        if failure is not None and outcome != Outcome.failure:
+            raise InvalidRequestError("a failure kind goes with outcome 'failure' only")
         with self.db.session() as s:
             r = s.get(Rollout, rollout_id)
             if r is None:
                 raise NotFoundError(f"rollout {rollout_id} does not exist")
             r.outcome_manual = outcome
+            if failure is not None:
+                r.failure = failure
             if notes is not None:
                 r.notes = notes
-            add_audit(s, actor, "rollout.label", "rollout", r.id, {"outcome": outcome})
+            add_audit(s, actor, "rollout.label", "rollout", r.id, {"outcome": outcome, "failure": failure})
             return r
+
+    def operator_status(self, run_id: int) -> dict[str, Any]:
+        """Where the run stands on a hardware rig (phase, rollout index, message, the last rollout's end)."""
+        from app.services.hardware_deployment import DESK
+
+        self.get_run(run_id)
+        return DESK.status(run_id)
+
+    def scene_ready(self, actor: str, run_id: int) -> dict[str, Any]:
+        """The operator reset the scene: the run's waiting rollout starts (409 when none waits)."""
+        from app.services.hardware_deployment import DESK
+
+        self.get_run(run_id)
+        DESK.scene_ready(run_id)
+        self.audit.record(actor, "run.scene_ready", "run", run_id)
+        return DESK.status(run_id)
+
+    def end_rollout(self, actor: str, run_id: int) -> dict[str, Any]:
+        """The operator ends the run's running rollout (409 when none runs); the run goes on."""
+        from app.services.hardware_deployment import DESK
+
+        self.get_run(run_id)
+        DESK.end_rollout(run_id)
+        self.audit.record(actor, "run.end_rollout", "run", run_id)
+        return DESK.status(run_id)
 
     def run_metrics(self, run_id: int) -> RunMetrics:
         """Success rate (manual label over automatic outcome) with a 95 % Wilson interval, and W1 (N)."""

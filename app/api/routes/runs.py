@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 
 from app.api.deps import IdPath, LabDep, TokenDep
 from app.api.errors import error_responses
-from app.api.schemas import RolloutLabel, RolloutOut, RunIn, RunMetricsOut, RunOut
+from app.api.schemas import OperatorStatusOut, RolloutLabel, RolloutOut, RunIn, RunMetricsOut, RunOut
 from app.db.models import Rollout
 
 router = APIRouter(tags=["deployment"], responses=error_responses(401))
@@ -80,4 +80,31 @@ def get_rollout(rollout_id: IdPath, lab: LabDep, token: TokenDep) -> RolloutOut:
 
 @router.put("/rollouts/{rollout_id}/label", response_model=RolloutOut, responses=error_responses(404))
 def label_rollout(rollout_id: IdPath, body: RolloutLabel, lab: LabDep, token: TokenDep) -> RolloutOut:
-    return rollout_out(lab.runs.label_rollout(token.name, rollout_id, body.outcome, body.notes))
+    """The operator's label: success or failure (with its kind: crushed, slipped, missed, timeout, other)."""
+    return rollout_out(lab.runs.label_rollout(token.name, rollout_id, body.outcome, body.notes, body.failure))
+
+
+@router.get("/deployment-runs/{run_id}/operator", response_model=OperatorStatusOut, responses=error_responses(404))
+def operator_status(run_id: IdPath, lab: LabDep, token: TokenDep) -> OperatorStatusOut:
+    """Hardware rig: the run's phase (moving to the start pose, waiting for the scene, rolling out, saving)."""
+    return OperatorStatusOut.model_validate(lab.runs.operator_status(run_id))
+
+
+@router.post(
+    "/deployment-runs/{run_id}/scene-ready",
+    response_model=OperatorStatusOut,
+    summary="hardware rig: the scene is reset, start the waiting rollout (409 when none waits)",
+    responses=error_responses(404, 409),
+)
+def scene_ready(run_id: IdPath, lab: LabDep, token: TokenDep) -> OperatorStatusOut:
+    return OperatorStatusOut.model_validate(lab.runs.scene_ready(token.name, run_id))
+
+
+@router.post(
+    "/deployment-runs/{run_id}/end-rollout",
+    response_model=OperatorStatusOut,
+    summary="hardware rig: end the running rollout; the run goes on to the next (409 when none runs)",
+    responses=error_responses(404, 409),
+)
+def end_rollout(run_id: IdPath, lab: LabDep, token: TokenDep) -> OperatorStatusOut:
+    return OperatorStatusOut.model_validate(lab.runs.end_rollout(token.name, run_id))

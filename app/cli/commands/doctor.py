@@ -4,7 +4,8 @@ Each device is checked on its own with a time limit, so one missing device neith
 hangs the command. The report names, per device, its driver, a state (``ok``, ``config_error``,
 ``connect_failed``, ``no_sample``, ``disconnect_failed``, ``timeout``), a short summary of the sample and,
 when something is wrong, the driver's message, which says what to check. Exit code 0 only when every
-device is ``ok``.
+device is ``ok``. For a hardware rig it also reports the deployment's safety settings (``safety``): the
+workspace box and target speed limits, the wrench and sensor-age limits, the gripper's squeeze cap.
 """
 
 from __future__ import annotations
@@ -157,7 +158,33 @@ def diagnose_config(cfg: RigConfig, timeout_s: float = 10.0) -> dict[str, Any]:
     if not devices:
         raise ConfigurationError(f"rig '{cfg.name}' configures no devices")
     report["ok"] = all(d["ok"] for d in report["devices"].values())
+    if cfg.kind == "hardware":
+        report["safety"] = deployment_safety(cfg)
     return report
+
+
+def deployment_safety(cfg: RigConfig) -> dict[str, Any]:
+    """What keeps a policy rollout on the rig safe (its ``[safety]`` and ``[deployment]`` tables, the
+    gripper's squeeze cap, franky's force reaction), one line of it on standard error."""
+    from farm_core.control.deployment_settings import parse_deployment, parse_safety, safety_summary
+
+    where = f"rig '{cfg.name}'"
+    devices = {kind: d.settings() for kind, d in cfg.devices.items()}
+    summary = safety_summary(parse_safety(cfg.safety, where), parse_deployment(cfg.deployment, where), devices)
+    progress(
+        "doctor: safety: workspace {lo} .. {hi} m, targets <= {v} m/s, wrench <= {f} N / {t} N m, sensor frames "
+        "<= {age:.0f} ms old, squeeze cap {pwm} (XL430 pwm_limit), franky force reaction {fr} N".format(
+            lo=summary["workspace_min_m"],
+            hi=summary["workspace_max_m"],
+            v=summary["max_linear_speed_m_s"],
+            f=summary["max_force_n"],
+            t=summary["max_torque_nm"],
+            age=summary["max_sensor_age_s"] * 1e3,
+            pwm=summary["gripper_pwm_limit"],
+            fr=summary["arm_force_limit_n"],
+        )
+    )
+    return summary
 
 
 def run(args: argparse.Namespace) -> int:
