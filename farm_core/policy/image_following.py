@@ -22,6 +22,7 @@ import torch
 from farm_core.datasets.schema import ACTION, STATE
 from farm_core.policy.data import WindowSource
 from farm_core.policy.diffusion import DiffusionPolicy
+from farm_core.policy.relative import position_indices
 from farm_core.policy.validation import position_columns
 
 #: held-out episodes paired with each other (each ordered pair is one comparison per step)
@@ -66,9 +67,9 @@ def _relative_ends(policy: DiffusionPolicy, items: list[dict[str, torch.Tensor]]
 
 
 def _state_xy(policy: DiffusionPolicy, batch: dict[str, torch.Tensor]) -> np.ndarray:
-    names = list(policy.config.state_names)
-    idx = [names.index("x"), names.index("y")]
-    return np.asarray(batch[STATE][:, -1, idx].float().cpu().numpy())
+    """The last observed x, y of each row ``(N, 2)`` (m)."""
+    xy = position_indices(policy.config.state_names, "state")[:2]
+    return np.asarray(batch[STATE][:, -1, xy].float().cpu().numpy())
 
 
 def _demo_relative_end(policy: DiffusionPolicy, item: dict[str, torch.Tensor], cols: list[int]) -> np.ndarray:

@@ -4,7 +4,6 @@ place in the training metrics (on real dataset stores; tiny networks, a few step
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +21,7 @@ from farm_core.policy.relative import policy_stats
 from farm_core.policy.train import Trainer
 from farm_core.policy.validation import chunk_error, evenly_spaced
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_a_component_constant_up_to_float_noise_normalises_near_zero_and_wide_ones_keep_min_max() -> None:

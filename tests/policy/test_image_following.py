@@ -3,7 +3,6 @@ know their episodes' lengths."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +16,7 @@ from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.image_following import N_STEPS, image_following
 from farm_core.policy.relative import policy_stats
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy(ds: WindowDataset) -> DiffusionPolicy:

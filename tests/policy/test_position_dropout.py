@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,13 +15,7 @@ from farm_core.policy.data import write_synthetic_dataset
 from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.relative import policy_stats
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_hidden_positions_in_training_only(tmp_path: Path) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +19,7 @@ from farm_core.policy.diffusion import DiffusionPolicy
 from farm_core.policy.relative import RELATIVE_ACTION, RelativePositions, policy_stats, relative_stats
 from farm_core.policy.train import Trainer
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _small(ds: WindowDataset, **kw: Any) -> PolicyConfig:
