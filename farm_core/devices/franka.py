@@ -50,6 +50,19 @@ class FrankySettings(BaseModel):
     max_target_distance_m: float = Field(default=0.15, gt=0.0)
     state_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
     reachability_timeout_s: float = Field(default=2.0, gt=0.0)
+    #: how long :meth:`FrankyArm.stop` blends the tracker's torque into franky's damping-only stop (s)
+    stop_ramp_s: float = Field(default=0.05, gt=0.0, le=1.0)
+    #: the joint damping that brings the arm to rest in that stop, shoulder to wrist (N m s / rad); franky's
+    #: default (14 on every joint) lets an arm moving at 4 cm/s run on for centimetres
+    stop_damping_nms_per_rad: tuple[float, float, float, float, float, float, float] = (
+        60.0,
+        60.0,
+        60.0,
+        60.0,
+        20.0,
+        20.0,
+        10.0,
+    )
 
 
 def _check_pose(T: FloatArray, what: str) -> FloatArray:
@@ -284,7 +297,16 @@ class FrankyArm(Arm):
         with self._lock:
             try:
                 if robot.is_in_control and robot.current_control_signal_type == franky.ControlSignalType.Torques:
-                    robot.move(franky.TorqueStopMotion(), asynchronous=True)
+                    if self._motion is not None:
+                        # the stop ramps the tracker's last torque down: aimed at where the arm is, that torque
+                        # no longer pulls it on towards the last streamed target while it ramps
+                        here = robot.current_pose.end_effector_pose
+                        self._motion.set_reference(franky.CartesianReference(target=here))
+                    stop = franky.TorqueStopMotion(
+                        damping=np.asarray(self.settings.stop_damping_nms_per_rad, dtype=np.float64),
+                        ramp_duration=self.settings.stop_ramp_s,
+                    )
+                    robot.move(stop, asynchronous=True)
                 elif robot.is_in_control:
                     robot.stop()
                 robot.join_motion(5.0)

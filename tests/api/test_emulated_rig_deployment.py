@@ -189,11 +189,6 @@ def test_two_rollouts_labelled_by_the_operator_give_the_runs_metrics(lab: Lab) -
     assert low == pytest.approx(0.0945, abs=1e-3) and high == pytest.approx(0.9055, abs=1e-3)  # Wilson, n = 2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 27: torque off, the estop label and no target after the stop hold, but the emulated arm "
-    "still moved 8.4 mm from 100 ms after the stop (bound 5 mm): franky-sim's stop or the pose stamps, open",
-)
 def test_the_estop_reaches_the_emulated_gripper_and_arm(lab: Lab) -> None:
     assert lab.emulator("register torque_enable")["value"] == 1
     run_id = lab.start_run(n_rollouts=2, max_duration_s=30.0)
