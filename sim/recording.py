@@ -28,7 +28,7 @@ from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderCo
 from farm_core.recording.summary import episode_summary
 from farm_core.rig import Rig, load_rig_config
 from sim.devices import SimCamera, SimPose, SimTactile
-from sim.rig import SimRigSettings, default_tactile_renderer, parse_sim_settings
+from sim.rig import SimRig, SimRigSettings, default_tactile_renderer, parse_sim_settings, sim_world
 from sim.scene_poses import SimScenePoses
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.registry import task_entry
@@ -44,11 +44,11 @@ def sim_rig_settings(rig: str | Path) -> tuple[str, SimRigSettings]:
     return cfg.name, parse_sim_settings(cfg.sim, cfg.name)
 
 
-def sim_recording_rig(env: TaskEnv, settings: SimRigSettings) -> Rig:
+def sim_recording_rig(env: TaskEnv, settings: SimRigSettings) -> SimRig:
     """The hand-held recording rig (camera, tactile, pose, gripper) on ``env.world`` (devices connected)."""
     world = env.world
     renderer = default_tactile_renderer() if settings.tactile_renderer else None
-    rig = Rig(
+    rig = SimRig(
         name="sim",
         clock=world,
         camera=SimCamera("sim.camera", world, settings.camera_width, settings.camera_height, settings.camera_rate_hz),
@@ -58,7 +58,8 @@ def sim_recording_rig(env: TaskEnv, settings: SimRigSettings) -> Rig:
         is_sim=True,
         estop=world,
         scene=SimScenePoses(world),
-        extras={"world": world},
+        world=world,
+        settings=settings,
     )
     rig.connect()
     return rig
@@ -88,7 +89,7 @@ def derived_streams(
         try:
             from farm_core.calibration.aruco_width import ArucoWidthConfig, CameraIntrinsics
 
-            world = rig.extras["world"]
+            world = sim_world(rig)
             w, h = rig.camera.resolution
             mc = world.config.model
             cfg = ArucoWidthConfig(

@@ -21,7 +21,8 @@ Settings (all optional; unknown fields fail naming the field)::
     rigid_body_in_ee_xyz_rpy = [0, 0, 0, 0, 0, 0]    #   T_tracker_base @ T_base_ee @ T_ee_body
     arm_max_force_n = 80.0
 
-The world is returned in ``rig.extras["world"]``; it is the rig's emergency stop (``rig.estop``) and, through
+The rig is a :class:`SimRig`: its world is ``rig.world`` (:func:`sim_world` gives it for any :class:`Rig`,
+refusing one that is not simulated); it is the rig's emergency stop (``rig.estop``) and, through
 :class:`sim.scene_poses.SimScenePoses`, its scene-pose source (``rig.scene``). With ``realtime = true``
 connecting the first device starts the world's real-time thread and disconnecting the last one stops it.
 """
@@ -29,7 +30,7 @@ connecting the first device starts the world's real-time thread and disconnectin
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -82,6 +83,24 @@ class SimRigSettings(BaseModel):
         )
 
 
+@dataclass(kw_only=True)
+class SimRig(Rig):
+    """A :class:`Rig` on a simulated world: ``world`` (the :class:`SimWorld` its devices read and command)
+    and ``settings`` (the ``[sim]`` table it was built from)."""
+
+    world: SimWorld
+    settings: SimRigSettings
+
+
+def sim_world(rig: Rig) -> SimWorld:
+    """The :class:`SimWorld` of a simulated rig; ConfigurationError for any other rig."""
+    if isinstance(rig, SimRig):
+        return rig.world
+    raise ConfigurationError(
+        f"rig '{rig.name}' is not a simulated rig (a {type(rig).__name__}, not a SimRig): it has no SimWorld"
+    )
+
+
 def default_tactile_renderer() -> TactileRenderer | None:
     """The simulated GelSight Mini renderer (:func:`sim.tactile.render.default_renderer`). Typed optional
     for the callers, which treat a rig without one as producing frames without an image."""
@@ -98,12 +117,12 @@ def parse_sim_settings(settings: dict[str, Any], name: str = "sim") -> SimRigSet
         raise ConfigurationError(f"rig '{name}': {format_validation_error('sim.', err)}") from err
 
 
-def build_sim_rig(name: str, settings: dict[str, Any]) -> Rig:
-    """Build (not connect) the simulated rig; ``rig.extras["world"]`` is the :class:`SimWorld`."""
+def build_sim_rig(name: str, settings: dict[str, Any]) -> SimRig:
+    """Build (not connect) the simulated rig; ``rig.world`` is its :class:`SimWorld`."""
     s = parse_sim_settings(settings, name)
     world = SimWorld(s.world_config())
     renderer = default_tactile_renderer() if s.tactile_renderer else None
-    rig = Rig(
+    rig = SimRig(
         name=name,
         clock=world,
         camera=SimCamera(f"{name}.camera", world, s.camera_width, s.camera_height, s.camera_rate_hz),
@@ -122,7 +141,8 @@ def build_sim_rig(name: str, settings: dict[str, Any]) -> Rig:
         is_sim=True,
         estop=world,
         scene=SimScenePoses(world),
-        extras={"world": world, "settings": s},
+        world=world,
+        settings=s,
     )
     if s.realtime:
         world.set_realtime_autostart(s.realtime_rate)

@@ -1,7 +1,7 @@
 """25 Hz gripper control loop jitter while policy inference at the paper's cost runs concurrently.
 
 The policy runner (:class:`farm_core.control.runner.PolicyRunner`, real-time mode) drives the analytic
-spring plant rig in wall-clock time: the dual-mode controller steps on every 25 Hz tactile frame, the
+spring model rig in wall-clock time: the dual-mode controller steps on every 25 Hz tactile frame, the
 policy ticks at 7 Hz, and the next chunk is inferred concurrently: by default in a child process
 (:class:`farm_core.control.inference_process.ProcessChunkPolicy`, one torch thread, lowered priority), as a
 deployment runs it, so inference never holds the control process's interpreter lock; ``--inference
@@ -10,7 +10,7 @@ policy from :mod:`farm_core.policy` (ResNet-18 per image, U-Net with down dims 5
 steps; random weights: the cost is the same), by default with the fp16 FastSampler, when that
 package is there, else a torch workload of comparable cost (two ResNet-18 and ten passes of a 1D conv
 stack). Its output is
-discarded; the executed actions come from a scripted grasp-and-hold policy so the plant stays in its
+discarded; the executed actions come from a scripted grasp-and-hold policy so the model stays in its
 workspace. ``load`` in the result says which load ran.
 
 Reported: ``p50_ms``/``p99_ms``/``max_ms`` of the control period's deviation from 40 ms (jitter),
@@ -31,12 +31,12 @@ import torch
 from app.cli.output import progress
 from farm_core.control.actions import ActionLayout
 from farm_core.control.observation import VariantObservationBuilder
-from farm_core.control.plant import SpringGripperParams, build_plant_rig
 from farm_core.control.runner import PolicyRunner
 from farm_core.control.runner_config import RunnerConfig, RunResult
 from farm_core.control.scripted import GoToPolicy
+from farm_core.control.spring_model import SpringGripperParams, build_spring_rig
 from farm_core.datasets.schema import ACTION, STATE, Stats, Variant, variant_schema
-from farm_core.eval.plant_task import grid_force_image
+from farm_core.eval.spring_grasp_task import grid_force_image
 
 CONTROL_PERIOD_S = 0.04
 TARGET_P99_MS = 4.0
@@ -186,9 +186,9 @@ class _LoadedPolicy:
 def _run(policy: Any, duration_s: float) -> RunResult:
     T0 = np.eye(4)
     T0[:3, 3] = (0.5, 0.0, 0.3)
-    rig, plant = build_plant_rig(SpringGripperParams(object_width_m=0.03), realtime=True, T_base_ee0=T0)
+    rig, model = build_spring_rig(SpringGripperParams(object_width_m=0.03), realtime=True, T_base_ee0=T0)
     rig.connect()
-    plant.start_realtime()
+    model.start_realtime()
     try:
         layout = ActionLayout.for_variant(VARIANT)
         runner = PolicyRunner(
@@ -200,7 +200,7 @@ def _run(policy: Any, duration_s: float) -> RunResult:
         )
         return runner.run_realtime(duration_s=duration_s)
     finally:
-        plant.stop()
+        model.stop()
         rig.disconnect()
 
 
@@ -282,7 +282,7 @@ def _summary(res: RunResult, inference_s: np.ndarray) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the control loop on the analytic plant for ``args.duration`` seconds with the inference load
+    """Run the control loop on the analytic spring model for ``args.duration`` seconds with the inference load
     ``args.load`` (after a baseline without it, when asked); returns the jitter and latency figures."""
     torch.set_num_threads(max(1, int(args.threads)))
     device = _device(args.device)

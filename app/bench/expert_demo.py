@@ -26,8 +26,8 @@ DEMO_MAX_LAG_S = 0.1
 
 class ExpertDemo:
     """A task's scripted expert demonstrating in its own simulated world, paced to real time, episode after
-    episode (the scene a person watches while recording): ``rig`` carries the camera, tactile sensor, pose
-    tracker and gripper of that world (``rig.extras["world"]``), as the expert recordings use them.
+    episode (the scene a person watches while recording): ``rig`` (a :class:`sim.rig.SimRig` on that world)
+    carries its camera, tactile sensor, pose tracker and gripper, as the expert recordings use them.
 
     The pacing is one schedule across episodes (a reset takes under a millisecond and the sim clock runs on);
     :meth:`wall_ns_of` gives the host time at which the schedule has a sample of sim time captured. When the

@@ -19,6 +19,7 @@ from app.cli.output import progress
 from farm_core.recording import Recorder, RecorderConfig, read_episode
 from farm_core.rig import RigConfig, build_rig
 from sim.recording import derived_streams
+from sim.rig import sim_world
 
 TARGET_SAVE_MS = 500.0
 
@@ -33,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     rig = build_rig(RigConfig(name="sim", kind="sim", sim={"realtime": True}))
-    world = rig.extras["world"]
+    world = sim_world(rig)
     missing: list[str] = []
     derived = derived_streams(rig, args.no_force, args.no_width, missing)
     root = args.out or Path(tempfile.mkdtemp(prefix="farm-bench-record-"))

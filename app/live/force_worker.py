@@ -13,7 +13,6 @@ frames, counted in :attr:`ForceWorker.skipped`, and never holds up the tactile i
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import threading
 import time
@@ -29,6 +28,7 @@ from app.live.config import LiveViewConfig
 from app.live.frame_backlog import FrameBacklog
 from app.live.threads import lower_priority
 from farm_core.devices.samples import TactileFrame
+from farm_core.force.paths import SIM_WEIGHTS
 from farm_core.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -40,11 +40,8 @@ ForceSink = Callable[[Rig, TactileFrame, npt.NDArray[np.float64] | None, float |
 
 
 def default_feats_weights() -> Path:
-    """The shipped sim-trained FEATS weights (``farm_core.force.estimator.SIM_WEIGHTS``), found without
-    importing torch."""
-    spec = importlib.util.find_spec("farm_core.force")
-    assert spec is not None and spec.submodule_search_locations is not None
-    return Path(next(iter(spec.submodule_search_locations))) / "weights" / "sim_feats.safetensors"
+    """The shipped sim-trained FEATS weights (:data:`farm_core.force.paths.SIM_WEIGHTS`; no torch loaded)."""
+    return SIM_WEIGHTS
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,6 @@ operator ``expert`` and for expert rollouts, ``farm_core.eval`` for rollout reco
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -41,12 +40,13 @@ from app.services.errors import UnavailableError
 from farm_core.errors import FarmError
 from farm_core.eval.episode import EpisodeHook, EpisodeLimits, run_episode
 from farm_core.eval.records import RolloutRecord
+from farm_core.policy.preload import preload_policy_stack as load_policy_stack
 from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderConfig, scan_episodes
 from farm_core.recording.derived import feats_force_stream
 from farm_core.rig import Rig
 from sim.evaluation import evaluate_checkpoint
 from sim.recording import ExpertRecording
-from sim.rig import parse_sim_settings
+from sim.rig import SimRig, parse_sim_settings
 from sim.tasks.env import EnvConfig, TaskEnv
 from sim.tasks.registry import EXPERT_POLICIES, make_expert, task_entry
 
@@ -115,7 +115,7 @@ class ExpertEpisode(RecorderEpisode):
     """An expert demonstration in the task's own simulated world (see the module docstring)."""
 
     def __init__(self, rig: Rig, request: RecordingRequest, stop: StopSignal) -> None:
-        settings = rig.extras.get("settings") or parse_sim_settings({})
+        settings = rig.settings if isinstance(rig, SimRig) else parse_sim_settings({})
         self.recording = ExpertRecording(
             request.task, request.episode_dir.parent, settings, stop=stop, max_time_s=EXPERT_MAX_SIM_S
         )
@@ -333,11 +333,7 @@ def preload_policy_stack() -> None:
     crashes the process (triton's and Mesa's LLVM collide), so the server loads them before the rig
     starts. The estimator's backend takes seconds to build; built here, no episode start waits for it
     (a sensor with its own marker reference: :func:`preload_sensor_estimator` once the rig is up)."""
-    for name in ("torch", "diffusers"):
-        try:
-            importlib.import_module(name)
-        except ImportError as err:
-            log.info("policy stack not preloaded (%s): %s", name, err)
+    load_policy_stack()
     try:
         from farm_core.force.estimator import SIM_WEIGHTS, shared_estimator
 

@@ -178,10 +178,12 @@ def _build_context(rig: Rig, request: RolloutRequest) -> _RunContext:
     ctx = demo_context(info.dataset, info.demonstrations)
     obs_cfg = ObservationConfig(
         variant=info.variant,
+        image_size=info.image_size,
         force_source="gt",  # the grid the adapter reads is the FEATS estimate of the newest tactile frame
         width_source="gripper",
         gripper_closed_below_m=ctx.gripper_closed_below_m,
         camera_size=rig.camera.resolution,
+        camera_zoom=ctx.camera_zoom,
     )
     plan = RigRolloutPlan(
         variant=info.variant,

@@ -3,8 +3,9 @@
 Each episode is synchronised to the tactile clock (:mod:`farm_core.datasets.sync`) and turned into the
 features of :func:`farm_core.datasets.schema.variant_schema`:
 
-- ``observation.image``: the wrist frame nearest each tactile frame, resized to 96x96 (``INTER_AREA``, the
-  whole frame, no crop), HxWx3 uint8 RGB;
+- ``observation.image``: the wrist frame nearest each tactile frame, its centre zoomed by ``camera_zoom``
+  (1: the whole frame) and resized to 96x96 (``INTER_AREA``; :func:`farm_core.datasets.images.wrist_image`),
+  HxWx3 uint8 RGB;
 - ``observation.force_image`` (farm): :func:`farm_core.force.force_image.force_image` of the FEATS grid;
 - ``observation.tactile_image`` (tactile-aware): the raw GelSight frame resized to 96x96;
 - ``observation.state``: the components of :data:`schema.STATE_NAMES` — ``force_z`` (total normal force,
@@ -26,10 +27,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
+from farm_core.datasets.images import check_camera_zoom, resize_area, wrist_image
 from farm_core.datasets.schema import (
     ACTION,
     ACTION_NAMES,
@@ -62,11 +63,14 @@ class BuildConfig:
 
     ``gripper_closed_below_m``: vision-only binary gripper threshold on the grip width;
     ``include_incomplete``: also use episodes interrupted by a crash (their readable part);
-    ``image_size``: side of the square image features.
+    ``image_size``: side of the square image features; ``camera_zoom``: the wrist image shows the central
+    ``1/camera_zoom`` of the frame's width and height (1: the whole frame), so that a small object spans
+    more of the policy's pixels; deployment zooms its frames by the value the dataset records.
     """
 
     sync: SyncConfig = field(default_factory=SyncConfig)
     image_size: int = IMAGE_SIZE
+    camera_zoom: float = 1.0
     gripper_closed_below_m: float = 0.03
     include_incomplete: bool = False
     overwrite: bool = False
@@ -97,12 +101,6 @@ class BuildResult:
             "episodes": self.episodes,
             "skipped": self.skipped,
         }
-
-
-def _resize(img: npt.NDArray[np.uint8], size: int) -> npt.NDArray[np.uint8]:
-    if img.shape[0] == size and img.shape[1] == size:
-        return img
-    return np.asarray(cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
 
 def _force_image_fn() -> Callable[[npt.NDArray[Any]], npt.NDArray[np.uint8]]:
@@ -145,15 +143,15 @@ def episode_features(
     if synced.camera_index is None:
         raise DataError("synchronisation ran without the camera")
     cam = ep.stream(ch.TOPIC_CAMERA)
-    out[IMAGE] = np.stack([_resize(cam.image(int(i)), size) for i in synced.camera_index])
+    out[IMAGE] = np.stack([wrist_image(cam.image(int(i)), size, cfg.camera_zoom) for i in synced.camera_index])
     if variant == "farm":
         if synced.force_grid_n is None:
             raise DataError("the farm variant needs the FEATS force grid")
         fi = _force_image_fn()
-        out[FORCE_IMAGE] = np.stack([_resize(fi(g), size) for g in synced.force_grid_n])
+        out[FORCE_IMAGE] = np.stack([resize_area(fi(g), size) for g in synced.force_grid_n])
     if variant == "tactile-aware":
         tac = ep.stream(ch.TOPIC_TACTILE)
-        out[TACTILE_IMAGE] = np.stack([_resize(tac.image(int(i)), size) for i in synced.tactile_index])
+        out[TACTILE_IMAGE] = np.stack([resize_area(tac.image(int(i)), size) for i in synced.tactile_index])
     return out
 
 
@@ -257,6 +255,7 @@ def build_dataset(
     ``on_episode(done, total)`` is called as each episode has been written."""
     cfg = config or BuildConfig()
     v = check_variant(variant)
+    check_camera_zoom(cfg.camera_zoom)
     if cfg.image_size < 8:
         raise ConfigurationError("BuildConfig.image_size must be >= 8")
     use, skipped = select_episodes(episodes, cfg)

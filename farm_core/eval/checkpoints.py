@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from farm_core.datasets.schema import FeatureSpec, Variant, variant_schema
+from farm_core.datasets.schema import IMAGE_SIZE, FeatureSpec, Variant, variant_schema
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,12 @@ class CheckpointInfo:
     #: what the checkpoint recorded about its demonstrations when it was shipped (``demo_context``'s
     #: ``recorded``: used where its dataset is not on this machine); None for a checkpoint never shipped
     demonstrations: dict[str, Any] | None = None
+
+    @property
+    def image_size(self) -> int:
+        """Side (px) of the square image features the policy was trained on (the dataset's; 96 without images)."""
+        sides = [int(f.shape[0]) for f in self.features.values() if f.kind == "image"]
+        return sides[0] if sides else IMAGE_SIZE
 
 
 def checkpoint_info(path: str | Path) -> CheckpointInfo:

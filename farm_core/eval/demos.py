@@ -37,7 +37,8 @@ class DemoContext:
 
     ``forces``: one normal-force trace (N, FEATS sign) per demonstration on the dataset clock; ``reason``
     says why there are none. ``dt_s``: the dataset step. ``force_source``/``width_source``: how the
-    episodes were synchronised; ``camera_size``: the recorded wrist frame size.
+    episodes were synchronised; ``camera_size``: the recorded wrist frame size; ``camera_zoom``: the
+    centre zoom the dataset's wrist images were built with (``BuildConfig.camera_zoom``).
     """
 
     source: Path | None
@@ -48,6 +49,7 @@ class DemoContext:
     width_source: WidthSource = "aruco"
     gripper_closed_below_m: float = 0.03
     camera_size: tuple[int, int] = DEFAULT_CAMERA_SIZE
+    camera_zoom: float = 1.0
     task: str | None = None
     #: what estimated the demonstrations' force while they were recorded (the episodes' ``derived.force``)
     force_estimator: dict[str, Any] | None = None
@@ -143,6 +145,7 @@ def _recorded_context(source: Path | None, recorded: Mapping[str, Any], reason: 
     ctx.force_source = "feats" if recorded.get("force_source") == "feats" else "gt"
     ctx.width_source = "gripper" if recorded.get("width_source") == "gripper" else "aruco"
     ctx.gripper_closed_below_m = float(recorded.get("gripper_closed_below_m", ctx.gripper_closed_below_m))
+    ctx.camera_zoom = float(recorded.get("camera_zoom", 1.0))
     size = recorded.get("camera_size")
     if isinstance(size, (list, tuple)) and len(size) == 2:
         ctx.camera_size = (int(size[0]), int(size[1]))
@@ -184,7 +187,9 @@ def _dataset_context(p: Path) -> DemoContext:
         return DemoContext(p, reason=f"cannot open dataset {p}: {err}")
     ctx = DemoContext(p, task=ds.task or None)
     ctx.dt_s = int(ds.sync.get("subsample", 1)) / TACTILE_RATE_HZ
-    ctx.gripper_closed_below_m = float(ds.attrs.get("build", {}).get("gripper_closed_below_m", 0.03))
+    build = ds.attrs.get("build", {})
+    ctx.gripper_closed_below_m = float(build.get("gripper_closed_below_m", 0.03))
+    ctx.camera_zoom = float(build.get("camera_zoom", 1.0))
     sources = [s.get("sources", {}) for s in ds.source_episodes if isinstance(s, dict)]
     if sources:
         ctx.force_source = "feats" if sources[0].get("force") == "feats" else "gt"

@@ -33,6 +33,7 @@ from farm_core.eval.experiment_report import (
     write_experiment_plots,
 )
 from farm_core.policy.config import POLICY_PRESETS, TRAIN_PRESETS, check_preset
+from farm_core.policy.preload import preload_policy_stack
 
 log = logging.getLogger(__name__)
 
@@ -251,15 +252,6 @@ class ExperimentResult:
             "results_json": str(self.results_path),
             "plots": [str(p) for p in self.plots],
         }
-
-
-def preload_policy_stack() -> None:
-    """Import the training stack (torch, diffusers and, through them, triton) now.
-
-    Loading triton's LLVM into a process whose MuJoCo renderer already loaded Mesa's (EGL, llvmpipe)
-    crashes the process; importing it before the first render is safe. Call this before any simulation.
-    """
-    import farm_core.policy.train  # noqa: F401
 
 
 def train_policy(

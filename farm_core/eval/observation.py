@@ -3,7 +3,7 @@
 A task environment (``sim.tasks.env.TaskEnv``) observes in simulator terms; :class:`PolicyObservationAdapter`
 turns each observation into the policy's features as :mod:`farm_core.datasets.build` turned the recording
 into the training dataset: the wrist frame at the recording's resolution goes through the recorder's JPEG
-round trip and an ``INTER_AREA`` resize to 96x96; the force image is
+round trip, the dataset's centre zoom and an ``INTER_AREA`` resize to 96x96; the force image is
 :func:`farm_core.force.force_image.force_image` of the 3x24x32 force grid (ground truth or FEATS, as the
 dataset's episodes were synchronised); the raw tactile image gets the tactile JPEG round trip and the same
 resize; the state holds the grid's total normal force (N, negative when pressing), the grip width (ArUco
@@ -17,11 +17,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
 from farm_core.calibration.aruco_width import ArucoWidthConfig, ArucoWidthMeter
+from farm_core.datasets.images import check_camera_zoom, resize_area, wrist_image
 from farm_core.datasets.schema import (
     ACTION,
     FORCE_IMAGE,
@@ -58,13 +58,6 @@ def jpeg_roundtrip(image: ImageU8, quality: int) -> ImageU8:
     return decode_jpeg(encode_jpeg(np.ascontiguousarray(image, dtype=np.uint8), quality))
 
 
-def resize_area(image: ImageU8, size: int) -> ImageU8:
-    """HxWx3 -> size x size x 3 with ``INTER_AREA`` (unchanged when already that size), as the builder does."""
-    if image.shape[0] == size and image.shape[1] == size:
-        return image
-    return np.asarray(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA), dtype=np.uint8)
-
-
 @dataclass(frozen=True)
 class ObservationConfig:
     """How environment observations become policy features (mirrors :class:`~farm_core.datasets.build.BuildConfig`).
@@ -73,7 +66,8 @@ class ObservationConfig:
     estimate of the tactile image). ``width_source``: ``"aruco"`` (markers in the wrist frame; when they are
     not visible the last measurement, else the gripper width) or ``"gripper"``. ``jpeg``: apply the
     recorder's JPEG round trip (off only for speed experiments). ``camera_size``: (width, height) of the
-    wrist frames the recording had; the environment must render at this size.
+    wrist frames the recording had; the environment must render at this size. ``camera_zoom``: the centre
+    zoom of the wrist frame the dataset was built with (:func:`farm_core.datasets.images.wrist_image`).
     """
 
     variant: Variant
@@ -85,9 +79,11 @@ class ObservationConfig:
     tactile_jpeg_quality: int = TACTILE_JPEG_QUALITY
     jpeg: bool = True
     camera_size: tuple[int, int] = DEFAULT_CAMERA_SIZE
+    camera_zoom: float = 1.0
 
     def __post_init__(self) -> None:
         check_variant(self.variant)
+        check_camera_zoom(self.camera_zoom)
         if self.force_source not in ("gt", "feats"):
             raise ConfigurationError(f"force_source must be 'gt' or 'feats', got {self.force_source!r}")
         if self.width_source not in ("aruco", "gripper"):
@@ -232,7 +228,7 @@ class PolicyObservationAdapter:
         names = IMAGE_FEATURES[self.variant]
         if IMAGE in names:
             img = jpeg_roundtrip(camera, c.camera_jpeg_quality) if c.jpeg else camera
-            out[IMAGE] = resize_area(img, size)
+            out[IMAGE] = wrist_image(img, size, c.camera_zoom)
         grid = self._grid(obs) if c.needs_grid else None
         if FORCE_IMAGE in names:
             assert grid is not None

@@ -29,6 +29,7 @@ from farm_core.force.marker_reference import MarkerReference
 from farm_core.force.marker_shear import MarkerShear
 from farm_core.force.network import INPUT_SIZE, FeatsUNet, check_state_dict
 from farm_core.force.normalization import ForceNormalization, load_normalization
+from farm_core.force.paths import SIM_WEIGHTS
 from farm_core.force.preprocess import (
     CELL_ALIGNED_BACKGROUND_U8,
     BackgroundSwap,
@@ -50,9 +51,6 @@ INPUT_STAGES: dict[str, type[ContactHighPass] | type[CellAlignedHighPass]] = {
     "cell_aligned_highpass": CellAlignedHighPass,
 }
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-#: the sim-trained estimator shipped with the repository (``farm force train`` reproduces it)
-SIM_WEIGHTS = WEIGHTS_DIR / "sim_feats.safetensors"
 CHECKPOINT_FORMAT = "farm-feats-v1"
 
 

@@ -48,6 +48,10 @@ class PolicyConfig(_Frozen):
     # vision
     vision_backbone: Literal["resnet18", "tiny"] = "resnet18"
     tiny_channels: tuple[int, ...] = (16, 32, 32)
+    #: stride of each tiny-backbone convolution (1 or 2; one per channel entry; empty: 2 for every layer):
+    #: a stride of 1 in the last layer gives the spatial softmax a feature map twice as fine, for objects a
+    #: few pixels across
+    tiny_strides: tuple[int, ...] = ()
     crop_shape: tuple[int, int] = (84, 84)
     crop_is_random: bool = True
     use_group_norm: bool = True
@@ -108,6 +112,10 @@ class PolicyConfig(_Frozen):
             raise ValueError("inference_noise_scale must be in [0, 1]")
         if self.kernel_size % 2 != 1:
             raise ValueError("kernel_size must be odd")
+        if self.tiny_strides and (
+            len(self.tiny_strides) != len(self.tiny_channels) or any(t not in (1, 2) for t in self.tiny_strides)
+        ):
+            raise ValueError("tiny_strides needs one stride (1 or 2) per tiny_channels entry (or none)")
         _, h, w = self.image_shape
         if self.image_features and (self.crop_shape[0] > h or self.crop_shape[1] > w):
             raise ValueError(f"crop_shape {self.crop_shape} is larger than the images {(h, w)}")

@@ -50,11 +50,11 @@ def _resnet18_backbone(use_group_norm: bool) -> nn.Module:
     return backbone
 
 
-def _tiny_backbone(in_channels: int, channels: tuple[int, ...]) -> nn.Module:
+def _tiny_backbone(in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...]) -> nn.Module:
     layers: list[nn.Module] = []
     c = in_channels
-    for out in channels:
-        layers += [nn.Conv2d(c, out, 3, stride=2, padding=1), nn.GroupNorm(max(1, out // 8), out), nn.ReLU()]
+    for out, stride in zip(channels, strides, strict=True):
+        layers += [nn.Conv2d(c, out, 3, stride=stride, padding=1), nn.GroupNorm(max(1, out // 8), out), nn.ReLU()]
         c = out
     return nn.Sequential(*layers)
 
@@ -90,7 +90,9 @@ class RgbEncoder(nn.Module):
         if config.vision_backbone == "resnet18":
             self.backbone = _resnet18_backbone(config.use_group_norm)
         else:
-            self.backbone = _tiny_backbone(c, config.tiny_channels)
+            self.backbone = _tiny_backbone(
+                c, config.tiny_channels, config.tiny_strides or (2,) * len(config.tiny_channels)
+            )
         with torch.no_grad():
             fmap = self.backbone(torch.zeros(1, c, *config.crop_shape)).shape[1:]
         self.pool = SpatialSoftmax(int(fmap[0]), int(fmap[1]), int(fmap[2]), config.spatial_softmax_num_keypoints)

@@ -22,8 +22,8 @@ class Rig:
     """The devices of one rig. Any device may be absent (a recording rig has no arm, say).
 
     ``estop`` and ``scene`` are the rig's typed capabilities (:mod:`farm_core.rig.capabilities`; None: it
-    has none). ``extras`` carries implementation objects a caller may need (the simulated world, for
-    instance); new code asks for a capability instead.
+    has none). An implementation adds what only it has in a subclass (the simulated world of
+    ``sim.rig.SimRig``); code above it asks for a capability instead.
     """
 
     name: str
@@ -38,7 +38,6 @@ class Rig:
     scene: ScenePoseSource | None = None
     #: the rig file it was built from (its ``[safety]`` and ``[deployment]`` tables); None when built by hand
     config: RigConfig | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
 
     def devices(self) -> dict[str, Device[Any]]:
         """The present devices by kind."""

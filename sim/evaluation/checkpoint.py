@@ -30,11 +30,11 @@ from farm_core.eval.evaluation import (
     rollout_config_for,
     write_json,
 )
-from farm_core.eval.experiment import preload_policy_stack
 from farm_core.eval.feats import feats_grid_fn, rollout_force_estimator
 from farm_core.eval.observation import MemoGrid, ObservationConfig, PolicyObservationAdapter
 from farm_core.eval.records import RolloutRecord
 from farm_core.eval.rollouts import default_force
+from farm_core.policy.preload import preload_policy_stack
 from sim.evaluation.env import make_env_factory
 from sim.evaluation.runner import RunnerRollouts, run_runner_rollouts
 from sim.tasks.registry import TASK_NAMES
@@ -85,10 +85,12 @@ def _setup(
         log.warning("the demonstrations are of task '%s', evaluating on '%s'", ctx.task, task)
     obs_cfg = ObservationConfig(
         variant=info.variant,
+        image_size=info.image_size,
         force_source=force_source or ctx.force_source,  # type: ignore[arg-type]
         width_source=width_source or ctx.width_source,  # type: ignore[arg-type]
         gripper_closed_below_m=ctx.gripper_closed_below_m,
         camera_size=ctx.camera_size,
+        camera_zoom=ctx.camera_zoom,
     )
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     policy = load_policy(info.path, device=dev)

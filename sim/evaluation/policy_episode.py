@@ -9,10 +9,10 @@ from farm_core.errors import ConfigurationError
 from farm_core.eval.checkpoints import CheckpointInfo, checkpoint_info
 from farm_core.eval.demos import DemoContext, demo_context
 from farm_core.eval.evaluation import rollout_config_for
-from farm_core.eval.experiment import preload_policy_stack
 from farm_core.eval.feats import feats_grid_fn
 from farm_core.eval.observation import ObservationConfig, PolicyObservationAdapter
 from farm_core.eval.rollouts import run_rollout
+from farm_core.policy.preload import preload_policy_stack
 from sim.evaluation.env import ENV_SCHEME, SimEvalEnv, variant_env
 from sim.tasks.env import TaskEnv
 
@@ -44,10 +44,12 @@ def _observation(env: TaskEnv, info: CheckpointInfo, ctx: DemoContext) -> Observ
         )
     obs_cfg = ObservationConfig(
         variant=info.variant,
+        image_size=info.image_size,
         force_source=ctx.force_source,
         width_source=ctx.width_source,
         gripper_closed_below_m=ctx.gripper_closed_below_m,
         camera_size=ctx.camera_size,
+        camera_zoom=ctx.camera_zoom,
     )
     if obs_cfg.needs_grid and obs_cfg.force_source == "gt" and not env.config.tactile_grid:
         raise ConfigurationError(

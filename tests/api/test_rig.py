@@ -6,11 +6,12 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any
 
 import httpx
 import pytest
 
+from sim.rig import sim_world
+from sim.world import SimWorld
 from tests.api.conftest import LiveServer
 
 ESTOP_LIMIT_S = 0.050
@@ -29,10 +30,10 @@ def test_status_shows_the_simulated_rig(api: httpx.Client) -> None:
     assert again["devices"]["tactile"]["samples"] > body["devices"]["tactile"]["samples"], "the rig is not streaming"
 
 
-def _world(srv: LiveServer) -> Any:
+def _world(srv: LiveServer) -> SimWorld:
     rig = srv.lab.runtime.rig
     assert rig is not None
-    return rig.extras["world"]
+    return sim_world(rig)
 
 
 #: readers in their own process (clients are other processes in the lab, not threads of the server)

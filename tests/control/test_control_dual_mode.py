@@ -1,4 +1,4 @@
-"""The dual-mode gripper controller on the analytic spring plant (farm_core.control.plant)."""
+"""The dual-mode gripper controller on the analytic spring model (farm_core.control.spring_model)."""
 
 from __future__ import annotations
 
@@ -9,14 +9,14 @@ from hypothesis import strategies as st
 
 from farm_core.control.dual_mode import DualModeConfig, DualModeController, GripperMode
 from farm_core.control.pid import PID, PIDConfig
-from farm_core.control.plant import SpringGripperParams, build_plant_rig
+from farm_core.control.spring_model import SpringGripperParams, build_spring_rig
 from farm_core.errors import ConfigurationError
 
 
 def _rig(params: SpringGripperParams | None = None):  # type: ignore[no-untyped-def]
-    rig, plant = build_plant_rig(params)
+    rig, model = build_spring_rig(params)
     rig.connect()
-    return rig, plant
+    return rig, model
 
 
 def test_switches_exactly_at_threshold_on_target_force() -> None:
@@ -114,14 +114,14 @@ def test_binary_scheme_fully_open_or_closed() -> None:
 
 @pytest.mark.parametrize("width_base", ["measured", "commanded"])
 def test_sign_convention_too_much_squeeze_opens_too_little_closes(width_base: str) -> None:
-    rig, plant = _rig(SpringGripperParams(object_width_m=0.04))
+    rig, model = _rig(SpringGripperParams(object_width_m=0.04))
     g = rig.gripper
     cfg = DualModeConfig(filter_window=1, bumpless_transfer=False, width_base=width_base)  # type: ignore[arg-type]
     # hold the object in width mode first so there is a present width and a previous goal
     c = DualModeController(g, cfg)
     c.set_target(0.035, -0.1)
     c.step(0.0)
-    plant.advance(0.2)
+    model.advance(0.2)
     base = g.width() if width_base == "measured" else c.status().goal_width_m
     assert base is not None
     c.set_target(0.035, -5.0)
@@ -142,12 +142,12 @@ def test_sign_convention_too_much_squeeze_opens_too_little_closes(width_base: st
 @pytest.mark.parametrize("stiffness", [800.0, 3000.0, 20000.0])
 @pytest.mark.parametrize("target_n", [-2.0, -6.0])
 def test_closed_loop_converges_to_target_force(stiffness: float, target_n: float) -> None:
-    rig, plant = _rig(SpringGripperParams(object_width_m=0.04, object_stiffness_n_per_m=stiffness))
+    rig, model = _rig(SpringGripperParams(object_width_m=0.04, object_stiffness_n_per_m=stiffness))
     c = DualModeController(rig.gripper)
     c.set_target(0.03, target_n)  # width target inside the object: contact is reached in width mode
     forces = []
     for _ in range(150):  # 6 s at 25 Hz
-        plant.advance(0.04)
+        model.advance(0.04)
         frame = rig.tactile.read_latest(1.0)
         assert frame.grid_gt_n is not None
         f = float(frame.grid_gt_n[2].sum())
@@ -162,12 +162,12 @@ def test_closed_loop_converges_to_target_force(stiffness: float, target_n: float
 
 
 def test_force_loop_follows_a_changing_target() -> None:
-    rig, plant = _rig(SpringGripperParams(object_width_m=0.03, object_stiffness_n_per_m=2500.0))
+    rig, model = _rig(SpringGripperParams(object_width_m=0.03, object_stiffness_n_per_m=2500.0))
     c = DualModeController(rig.gripper)
     for target in (-3.0, -8.0, -1.5):
         c.set_target(0.02, target)
         for _ in range(75):
-            plant.advance(0.04)
+            model.advance(0.04)
             frame = rig.tactile.read_latest(1.0)
             assert frame.grid_gt_n is not None
             c.step(float(frame.grid_gt_n[2].sum()), dt_s=0.04)
@@ -202,12 +202,12 @@ def test_pid_unwinds_immediately_after_saturation() -> None:
 
 def test_controller_integral_stays_bounded_under_an_unreachable_target() -> None:
     """An object too soft for the target: the loop saturates, the integral stays clamped."""
-    rig, plant = _rig(SpringGripperParams(object_width_m=0.04, object_stiffness_n_per_m=100.0))
+    rig, model = _rig(SpringGripperParams(object_width_m=0.04, object_stiffness_n_per_m=100.0))
     c = DualModeController(rig.gripper)
     c.set_target(0.0, -20.0)
     lo, hi = c.pid.config.integral_bounds
     for _ in range(200):
-        plant.advance(0.04)
+        model.advance(0.04)
         frame = rig.tactile.read_latest(1.0)
         assert frame.grid_gt_n is not None
         s = c.step(float(frame.grid_gt_n[2].sum()))

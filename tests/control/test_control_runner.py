@@ -1,4 +1,4 @@
-"""The policy runner on the analytic plant rig: stale actions dropped, concurrency, safety stop."""
+"""The policy runner on the analytic spring model rig: stale actions dropped, concurrency, safety stop."""
 
 from __future__ import annotations
 
@@ -10,15 +10,15 @@ import pytest
 from farm_core.control.actions import ActionLayout, ChunkPolicy
 from farm_core.control.dual_mode import GripperMode
 from farm_core.control.observation import VariantObservationBuilder
-from farm_core.control.plant import SpringGripperParams, build_plant_rig
 from farm_core.control.runner import PolicyRunner
 from farm_core.control.runner_config import RunnerConfig
 from farm_core.control.safety import SafetyConfig, SafetyLimits
 from farm_core.control.schedule import ActionSchedule
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
+from farm_core.control.spring_model import SpringGripperParams, build_spring_rig
 from farm_core.datasets.schema import ACTION_NAMES, STATE
 from farm_core.errors import ConfigurationError, DataError
-from tests.control.plant_runs import run_realtime_on_plant, start_pose
+from tests.control.spring_runs import run_realtime_on_spring_model, start_pose
 
 DT_NS = 100_000_000  # 0.1 s
 
@@ -53,11 +53,11 @@ def test_schedule_with_latency_and_offset() -> None:
 
 
 def _runner(policy: ChunkPolicy, cfg: RunnerConfig, variant: str = "force-aware", **rig_kw: object):  # type: ignore[no-untyped-def]
-    rig, plant = build_plant_rig(T_base_ee0=start_pose(), **rig_kw)  # type: ignore[arg-type]
+    rig, model = build_spring_rig(T_base_ee0=start_pose(), **rig_kw)  # type: ignore[arg-type]
     rig.connect()
     layout = ActionLayout.for_variant(variant)
     runner = PolicyRunner(rig, policy, layout, VariantObservationBuilder(variant), config=cfg)  # type: ignore[arg-type]
-    return rig, plant, runner
+    return rig, model, runner
 
 
 @pytest.mark.parametrize("latency_s", [0.0, 0.3, 0.75])
@@ -67,8 +67,8 @@ def test_stepped_runner_never_executes_stale_actions(latency_s: float) -> None:
     layout = ActionLayout.for_variant("force-aware")
     policy = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-4.0)
     cfg = RunnerConfig(simulated_inference_latency_s=latency_s)
-    rig, plant, runner = _runner(policy, cfg)
-    res = runner.run_stepped(plant.advance, duration_s=6.0)
+    rig, model, runner = _runner(policy, cfg)
+    res = runner.run_stepped(model.advance, duration_s=6.0)
     assert res.reason == "duration", res.error
     dt = cfg.dt_s
     assert res.actions_executed > 0
@@ -94,8 +94,8 @@ def test_stepped_runner_counts_starvation_when_inference_is_too_slow() -> None:
     layout = ActionLayout.for_variant("tactile-aware")
     policy = GoToPolicy(layout, start_pose(), n_actions=4)
     cfg = RunnerConfig(n_action_steps=4, simulated_inference_latency_s=1.0, prefetch_margin_steps=0)
-    _, plant, runner = _runner(policy, cfg, "tactile-aware")
-    res = runner.run_stepped(plant.advance, duration_s=4.0)
+    _, model, runner = _runner(policy, cfg, "tactile-aware")
+    res = runner.run_stepped(model.advance, duration_s=4.0)
     # chunks of 4 actions (0.57 s) with 1 s latency: every action is already past on arrival
     assert res.actions_executed == 0
     assert res.actions_dropped == 4 * res.chunks
@@ -108,7 +108,7 @@ def test_realtime_runner_inference_runs_concurrently() -> None:
     layout = ActionLayout.for_variant("farm")
     inner = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-3.0)
     policy = DelayedPolicy(inner, 0.3)  # longer than two policy ticks
-    res, plant = run_realtime_on_plant(policy, layout, duration_s=3.0)
+    res, model = run_realtime_on_spring_model(policy, layout, duration_s=3.0)
     assert res.reason == "duration", res.error
     assert res.chunks >= 2
     assert res.ticks_waiting_on_inference == 0
@@ -120,7 +120,7 @@ def test_realtime_runner_inference_runs_concurrently() -> None:
     # the benchmark measures jitter, this test runs on shared CPUs)
     assert res.control_steps >= 0.5 * 25 * 3.0
     assert np.median(res.control_periods_s) == pytest.approx(0.04, abs=0.01)
-    assert plant.gripper.contact_force_n() == pytest.approx(-3.0, abs=0.5)
+    assert model.gripper.contact_force_n() == pytest.approx(-3.0, abs=0.5)
 
 
 def test_safety_threshold_ends_the_rollout() -> None:
@@ -133,14 +133,14 @@ def test_safety_threshold_ends_the_rollout() -> None:
 
     layout = ActionLayout.for_variant("vision-only")
     policy = GoToPolicy(layout, goal, speed_m_s=0.1, closed=1.0)
-    rig, plant = build_plant_rig(T_base_ee0=start_pose(), wrench_fn=table, arm_max_linear_speed_m_s=0.1)
+    rig, model = build_spring_rig(T_base_ee0=start_pose(), wrench_fn=table, arm_max_linear_speed_m_s=0.1)
     rig.connect()
     safety = SafetyLimits(SafetyConfig(max_force_n=30.0))
     runner = PolicyRunner(rig, policy, layout, VariantObservationBuilder("vision-only"), safety=safety)
-    res = runner.run_stepped(plant.advance, duration_s=10.0)
+    res = runner.run_stepped(model.advance, duration_s=10.0)
     assert res.reason == "safety"
     assert res.error is not None and "force" in res.error
-    z = plant.arm.current_pose()[2, 3]
+    z = model.arm.current_pose()[2, 3]
     assert 0.19 <= z < 0.2  # stopped within a tactile frame (4 mm at 0.1 m/s) of exceeding 30 N (6 mm)
     assert runner.controller.mode == GripperMode.BINARY
 
@@ -148,9 +148,9 @@ def test_safety_threshold_ends_the_rollout() -> None:
 def test_done_callback_and_bad_chunks() -> None:
     layout = ActionLayout.for_variant("tactile-aware")
     policy = GoToPolicy(layout, start_pose())
-    _, plant, runner = _runner(policy, RunnerConfig(), "tactile-aware")
+    _, model, runner = _runner(policy, RunnerConfig(), "tactile-aware")
     runner.done = lambda snap: snap.t_ns >= 1_000_000_000
-    res = runner.run_stepped(plant.advance, duration_s=5.0)
+    res = runner.run_stepped(model.advance, duration_s=5.0)
     assert res.reason == "done" and res.duration_s == pytest.approx(1.0, abs=0.2)
 
     class WrongShape:
@@ -164,7 +164,7 @@ def test_done_callback_and_bad_chunks() -> None:
 
 
 def test_runner_needs_arm_gripper_tactile() -> None:
-    rig, _ = build_plant_rig(SpringGripperParams())
+    rig, _ = build_spring_rig(SpringGripperParams())
     rig.arm = None
     with pytest.raises(ConfigurationError):
         PolicyRunner(

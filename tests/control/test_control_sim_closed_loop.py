@@ -1,4 +1,4 @@
-"""The dual-mode controller closing the loop on the MuJoCo rig (sim.tasks), not only the analytic plant."""
+"""The dual-mode controller closing the loop on the MuJoCo rig (sim.tasks), not only the analytic spring model."""
 
 from __future__ import annotations
 

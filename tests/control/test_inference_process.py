@@ -13,7 +13,7 @@ from farm_core.control.actions import ActionLayout
 from farm_core.control.inference_process import InferenceProcessError, ProcessChunkPolicy
 from farm_core.control.scripted import DelayedPolicy, GoToPolicy
 from farm_core.datasets.schema import STATE
-from tests.control.plant_runs import run_realtime_on_plant, start_pose
+from tests.control.spring_runs import run_realtime_on_spring_model, start_pose
 
 
 class FailingPolicy:
@@ -77,9 +77,9 @@ def test_realtime_runner_with_inference_in_a_child_process() -> None:
     goal[:3, 3] = (0.55, 0.0, 0.3)
     inner = GoToPolicy(layout, goal, speed_m_s=0.05, width_m=0.03, force_n=-3.0)
     with ProcessChunkPolicy(DelayedPolicy, inner, 0.3) as remote:
-        res, plant = run_realtime_on_plant(remote, layout, duration_s=2.5)
+        res, model = run_realtime_on_spring_model(remote, layout, duration_s=2.5)
     assert res.reason == "duration", res.error
     assert res.chunks >= 2
     assert res.ticks_waiting_on_inference == 0
     assert all(idx >= 2 for _, idx, _ in res.executed)  # 0.3 s in the child: rows 0..2 were past
-    assert plant.gripper.contact_force_n() == pytest.approx(-3.0, abs=0.5)
+    assert model.gripper.contact_force_n() == pytest.approx(-3.0, abs=0.5)

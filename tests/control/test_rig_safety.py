@@ -1,5 +1,5 @@
 """The safety pieces of a hardware rollout: the rig file's tables, the guard's stale-sensor and fault
-checks, the squeeze cap and the logged clamps, on the analytic plant rig (real device interfaces)."""
+checks, the squeeze cap and the logged clamps, on the analytic spring model rig (real device interfaces)."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ import pytest
 
 from farm_core.control.deployment_settings import parse_deployment, parse_safety, safety_summary
 from farm_core.control.observation import RigSnapshot
-from farm_core.control.plant import build_plant_rig
 from farm_core.control.rig_rollout import failure_code
 from farm_core.control.rig_safety import LoggedSafetyLimits, RolloutGuard, SqueezeCappedController, StaleSensorError
 from farm_core.control.runner_config import RunResult
+from farm_core.control.spring_model import build_spring_rig
 from farm_core.errors import ConfigurationError
 from farm_core.rig import load_rig_config
-from tests.control.plant_runs import start_pose
+from tests.control.spring_runs import start_pose
 
 
 def test_the_rig_files_tables_parse_and_bad_fields_are_named() -> None:
@@ -39,16 +39,16 @@ def test_the_rig_files_tables_parse_and_bad_fields_are_named() -> None:
 
 
 def test_the_guard_ends_a_rollout_on_a_stale_tactile_frame_and_on_the_operators_word() -> None:
-    rig, plant = build_plant_rig(realtime=True, T_base_ee0=start_pose())
+    rig, model = build_spring_rig(realtime=True, T_base_ee0=start_pose())
     rig.connect()
-    plant.start_realtime()
+    model.start_realtime()
     try:
         end, stop = threading.Event(), threading.Event()
         guard = RolloutGuard(rig, 0.2, end, stop)
         snap = RigSnapshot(t_ns=0, T_policy_body=np.eye(4))
         time.sleep(0.2)
         assert guard(snap) is False  # frames are fresh
-        plant.stop()  # the sensors stop delivering
+        model.stop()  # the sensors stop delivering
         time.sleep(0.3)
         with pytest.raises(StaleSensorError, match=r"tactile .* stopped delivering"):
             guard(snap)
@@ -61,7 +61,7 @@ def test_the_guard_ends_a_rollout_on_a_stale_tactile_frame_and_on_the_operators_
         assert failure_code(RunResult(reason="done"), fresh) == (None, "ended by the operator")
         assert failure_code(RunResult(reason="duration"), RolloutGuard(rig, 1, end, stop))[0] == "timeout"
     finally:
-        plant.stop()
+        model.stop()
         rig.disconnect()
 
 
@@ -76,7 +76,7 @@ def test_targets_are_clamped_and_reported_and_the_squeeze_is_capped() -> None:
     assert report.workspace_clamped and report.linear_speed_clamped and limits.clamps == 1
     assert np.linalg.norm(T_safe[:3, 3] - start_pose()[:3, 3]) == pytest.approx(0.025)
     assert seen and seen[0][0][0, 3] == 2.0 and seen[0][2] is True
-    rig, _ = build_plant_rig()
+    rig, _ = build_spring_rig()
     rig.connect()
     try:
         assert rig.gripper is not None

@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from farm_core.datasets.build import BuildConfig, build_dataset
+from farm_core.datasets.images import resize_area
 from farm_core.datasets.lerobot_export import ExportConfig, export_lerobot
 from farm_core.datasets.schema import (
     ACTION,
@@ -23,18 +24,21 @@ from farm_core.datasets.schema import (
     check_variant,
 )
 from farm_core.datasets.store import open_dataset
-from farm_core.datasets.sync import SyncConfig
+from farm_core.datasets.sync import SyncConfig, synchronize
 from farm_core.datasets.training import WindowDataset
-from farm_core.errors import DataError
-from farm_core.recording import Recorder, RecorderConfig, read_meta
+from farm_core.errors import ConfigurationError, DataError
+from farm_core.eval.demos import demo_context
+from farm_core.recording import Recorder, RecorderConfig, read_episode, read_meta
+from farm_core.recording.channels import TOPIC_CAMERA
 from farm_core.rig import RigConfig, build_rig
+from sim.rig import sim_world
 
 
 def _record(root: Path, tasks: list[str]) -> None:
     """Episodes on the simulated rig: the arm moves 6 cm along y and the gripper closes half way."""
     rig = build_rig(RigConfig(name="sim-ds", kind="sim", sim={"camera_width": 212, "camera_height": 120}))
     rig.connect()
-    world = rig.extras["world"]
+    world = sim_world(rig)
     rec = Recorder(rig, root, RecorderConfig(required=("camera", "tactile", "pose")), mode="pump")
     world.add_post_step_hook(lambda w: rec.pump())
     assert rig.gripper is not None
@@ -128,6 +132,25 @@ def test_bad_inputs_fail_clearly_and_damage_nothing(episodes: Path, tmp_path: Pa
     with pytest.raises(DataError, match="already exists"):
         build_dataset("vision-only", episodes / "plant", tmp_path / "v")
     np.testing.assert_array_equal(open_dataset(tmp_path / "v").load(STATE), before)
+
+
+def test_a_zoomed_build_keeps_the_wrist_frames_centre_and_tells_deployment(episodes: Path, tmp_path: Path) -> None:
+    build_dataset("vision-only", episodes / "plant", tmp_path / "z", BuildConfig(camera_zoom=2.0))
+    ds = open_dataset(tmp_path / "z")
+    images = ds.load(IMAGE)
+    assert images.shape[1:] == (96, 96, 3) and ds.attrs["build"]["camera_zoom"] == 2.0
+    # the first step's image is the centre half of the frame it was synchronised to, resized
+    ep = read_episode(Path(ds.source_episodes[0]["path"]))
+    synced = synchronize(ep, SyncConfig(), need_camera=True)
+    assert synced.camera_index is not None
+    frame = ep.stream(TOPIC_CAMERA).image(int(synced.camera_index[0]))
+    h, w = frame.shape[:2]
+    np.testing.assert_array_equal(images[0], resize_area(frame[h // 4 : h // 4 + h // 2, w // 4 : w // 4 + w // 2], 96))
+    assert not np.array_equal(images[0], resize_area(frame, 96))
+    assert demo_context(tmp_path / "z").camera_zoom == 2.0
+    with pytest.raises(ConfigurationError, match="camera_zoom"):
+        build_dataset("vision-only", episodes / "plant", tmp_path / "bad", BuildConfig(camera_zoom=0.5))
+    assert not (tmp_path / "bad").exists()
 
 
 def test_lerobot_v3_export_layout(episodes: Path, tmp_path: Path) -> None:

@@ -144,6 +144,7 @@ def test_doctor_on_the_simulated_rig(capsys: pytest.CaptureFixture[str]) -> None
 def test_calibrate_width_on_the_simulated_rig(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The whole chain: sweep the sim gripper, ArUco on rendered wrist images, fit, save."""
     from farm_core.rig.rig import build_rig
+    from sim.rig import sim_world
 
     argv = ["calibrate", "width", "--rig", "sim", "--yes", "--json", "--steps", "8", "--settle", "0.4"]
     assert cli([*argv, "--calibration-dir", str(tmp_path)]) == 0
@@ -152,7 +153,7 @@ def test_calibrate_width_on_the_simulated_rig(tmp_path: Path, capsys: pytest.Cap
     rig = build_rig("sim")
     assert rig.gripper is not None
     true_map = rig.gripper.width_map
-    rig.extras["world"].close()
+    sim_world(rig).close()
     for w in (0.01, 0.04, 0.08):
         assert (true_map.ticks(w) - fitted["ticks_at_zero"]) / fitted["ticks_per_m"] == pytest.approx(w, abs=0.002)
     assert out["result"]["rms_residual_m"] < 0.001

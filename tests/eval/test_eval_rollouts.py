@@ -1,4 +1,4 @@
-"""run_rollouts on the plant grasp task (the Gymnasium-style protocol) and the evaluation folder."""
+"""run_rollouts on the spring grasp task (the Gymnasium-style protocol) and the evaluation folder."""
 
 from __future__ import annotations
 
@@ -12,17 +12,17 @@ import pytest
 from farm_core.control.actions import ActionLayout
 from farm_core.control.scripted import GoToPolicy
 from farm_core.errors import ConfigurationError
-from farm_core.eval.plant_task import PlantGraspEnv
 from farm_core.eval.report import write_evaluation
 from farm_core.eval.rollouts import RolloutConfig, run_rollouts, summarize
+from farm_core.eval.spring_grasp_task import SpringGraspEnv
 
 
-def _policy(env: PlantGraspEnv, **kw: Any) -> GoToPolicy:
+def _policy(env: SpringGraspEnv, **kw: Any) -> GoToPolicy:
     return GoToPolicy(ActionLayout.for_variant(env.variant), env.T_start, **kw)
 
 
 def test_force_controlled_grasp_succeeds_and_binary_grasp_crushes() -> None:
-    env = PlantGraspEnv("farm")
+    env = SpringGraspEnv("farm")
     recs = run_rollouts(lambda: env, _policy(env, width_m=0.016, force_n=-4.0), n=4, seed=0)
     assert [r.success for r in recs] == [True] * 4
     assert all(r.failure is None and r.terminated for r in recs)
@@ -31,7 +31,7 @@ def test_force_controlled_grasp_succeeds_and_binary_grasp_crushes() -> None:
         assert -10.0 < r.peak_force_n < -2.0
         assert r.force_n[-1] == pytest.approx(-4.0, abs=2.0)
 
-    env_v = PlantGraspEnv("vision-only")
+    env_v = SpringGraspEnv("vision-only")
     recs_v = run_rollouts(lambda: env_v, _policy(env_v, closed=1.0), n=3, seed=0)
     assert not any(r.success for r in recs_v)
     assert {r.failure for r in recs_v} == {"crushed"}
@@ -45,7 +45,7 @@ def test_force_controlled_grasp_succeeds_and_binary_grasp_crushes() -> None:
 
 
 def test_timeout_and_seeds_are_reproducible() -> None:
-    env = PlantGraspEnv("tactile-aware")
+    env = SpringGraspEnv("tactile-aware")
     cfg = RolloutConfig(max_steps=30)
     open_policy = _policy(env, width_m=0.08)  # never closes
     recs = run_rollouts(lambda: env, open_policy, n=2, seed=5, config=cfg)
@@ -59,7 +59,7 @@ def test_timeout_and_seeds_are_reproducible() -> None:
 
 
 def test_policy_sees_stacked_observations() -> None:
-    env = PlantGraspEnv("farm")
+    env = SpringGraspEnv("farm")
     seen: list[dict[str, tuple[int, ...]]] = []
 
     class Recorder:
@@ -79,7 +79,7 @@ def test_policy_sees_stacked_observations() -> None:
 
 
 def test_write_evaluation_folder(tmp_path: Path) -> None:
-    env = PlantGraspEnv("force-aware")
+    env = SpringGraspEnv("force-aware")
     recs = run_rollouts(lambda: env, _policy(env, width_m=0.016, force_n=-4.0), n=2, seed=1)
     demos = [np.full(30, -4.0), np.full(50, -3.5)]
     summary = write_evaluation(recs, tmp_path, demo_forces=demos, label="force-aware")

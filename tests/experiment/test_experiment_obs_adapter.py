@@ -7,8 +7,9 @@ import pytest
 
 import farm_core.policy.train  # noqa: F401  (before any MuJoCo render: see preload_policy_stack)
 from farm_core.datasets import build
+from farm_core.datasets.images import resize_area, wrist_image
 from farm_core.datasets.schema import ACTION, FORCE_IMAGE, IMAGE, STATE, TACTILE_IMAGE, VARIANTS, variant_schema
-from farm_core.errors import DataError
+from farm_core.errors import ConfigurationError, DataError
 from farm_core.eval.actions import VariantActionEnv
 from farm_core.eval.observation import (
     CAMERA_JPEG_QUALITY,
@@ -53,12 +54,12 @@ def test_adapter_matches_the_builder_feature_by_feature(variant: str) -> None:
         assert out[name].dtype == (np.uint8 if spec.kind == "image" else np.float32), name
     # the builder's own pipeline on the recorder's JPEG round trip
     cam = decode_jpeg(encode_jpeg(obs["image"], RecorderConfig().jpeg_quality_camera))  # type: ignore[arg-type]
-    np.testing.assert_array_equal(out[IMAGE], build._resize(cam, 96))
+    np.testing.assert_array_equal(out[IMAGE], resize_area(cam, 96))
     if FORCE_IMAGE in out:
-        np.testing.assert_array_equal(out[FORCE_IMAGE], build._resize(build._force_image_fn()(obs["tactile_grid"]), 96))
+        np.testing.assert_array_equal(out[FORCE_IMAGE], resize_area(build._force_image_fn()(obs["tactile_grid"]), 96))
     if TACTILE_IMAGE in out:
         tac = decode_jpeg(encode_jpeg(obs["tactile_image"], RecorderConfig().jpeg_quality_tactile))  # type: ignore[arg-type]
-        np.testing.assert_array_equal(out[TACTILE_IMAGE], build._resize(tac, 96))
+        np.testing.assert_array_equal(out[TACTILE_IMAGE], resize_area(tac, 96))
     names = specs[STATE].names
     state = dict(zip(names, out[STATE].tolist(), strict=True))
     assert state["x"] == pytest.approx(0.4) and state["r11"] == pytest.approx(1.0)
@@ -69,6 +70,18 @@ def test_adapter_matches_the_builder_feature_by_feature(variant: str) -> None:
     if "gripper_closed" in state:
         assert state["gripper_closed"] == 1.0  # 20 mm < the 30 mm threshold
         assert adapter(_fake_obs(rng, t_ns=1, width_m=0.05))[STATE][0] == 0.0
+
+
+def test_adapter_zooms_the_wrist_frame_as_the_dataset_recorded() -> None:
+    obs = _fake_obs(np.random.default_rng(4))
+    cam = decode_jpeg(encode_jpeg(obs["image"], RecorderConfig().jpeg_quality_camera))  # type: ignore[arg-type]
+    zoomed = PolicyObservationAdapter(ObservationConfig("vision-only", width_source="gripper", camera_zoom=2.0))(obs)
+    np.testing.assert_array_equal(zoomed[IMAGE], wrist_image(cam, 96, 2.0))
+    h, w = cam.shape[:2]
+    centre = cam[h // 4 : h // 4 + h // 2, w // 4 : w // 4 + w // 2]
+    np.testing.assert_array_equal(zoomed[IMAGE], resize_area(np.ascontiguousarray(centre), 96))
+    with pytest.raises(ConfigurationError, match="camera_zoom"):
+        ObservationConfig("vision-only", camera_zoom=0.0)
 
 
 def test_adapter_refuses_wrong_camera_size_and_missing_inputs() -> None:

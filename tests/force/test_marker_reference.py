@@ -102,6 +102,7 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
     from farm_core.force.pipeline import TactileForcePipeline
     from farm_core.recording.derived import feats_force_stream
     from farm_core.rig import RigConfig, build_rig
+    from sim.rig import sim_world
 
     other = _other_sensor(seed=1)
     ref, _ = reference_from_frames([other.render(np.zeros((240, 320), np.float32)) for _ in range(5)])
@@ -146,7 +147,7 @@ def test_the_pipeline_recorder_and_view_register_the_shear_to_the_sensors_patter
         assert g_rig is not None and np.allclose(g_rig, shipped(frame).estimate.grid_n)
     finally:
         view.close()
-        rig.extras["world"].close()
+        sim_world(rig).close()
 
 
 def test_calibrate_tactile_reference_on_the_simulated_rig(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -10,7 +10,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +22,7 @@ from app.services.activities import RecordingRequest
 from app.services.rig_runtime import EpisodeEnd, RigRuntime
 from farm_core.recording import read_episode
 from farm_core.rig import Rig, RigConfig, build_rig
+from sim.rig import sim_world
 
 #: a small wrist camera spares the (shared) CPU; the live view does not care about the size
 SIM = {"realtime": True, "camera_width": 160, "camera_height": 90}
@@ -136,7 +136,7 @@ def test_recording_by_hand_in_simulation(tmp_path: Path) -> None:
         _wait(lambda: view.n_clients() == 1, 20, "viser to count the client")
         rig = runtime.rig
         assert rig is not None and rig.arm is not None and rig.gripper is not None
-        world: Any = rig.extras["world"]
+        world = sim_world(rig)
         ids = view.control_ids()
         folder = tmp_path / "episodes" / "000001"
         runtime.start_recording(
@@ -207,7 +207,7 @@ def test_hand_control_refuses_without_a_person_or_after_estop(tmp_path: Path) ->
         _wait(lambda: not view.hand_control, 10, "the e-stop to switch hand control off")
         rig = runtime.rig
         assert rig is not None
-        world: Any = rig.extras["world"]
+        world = sim_world(rig)
         target0 = world.ee_target()
         T1 = target0.copy()
         T1[0, 3] += 0.05

@@ -24,10 +24,11 @@ PRELUDE = textwrap.dedent(
     import os, sys, json, time
     from farm_core.recording import Recorder, RecorderConfig
     from farm_core.rig import RigConfig, build_rig
+    from sim.rig import sim_world
     root = sys.argv[1]
     rig = build_rig(RigConfig(name="sim-crash", kind="sim", sim={"camera_width": 212, "camera_height": 120}))
     rig.connect()
-    world = rig.extras["world"]
+    world = sim_world(rig)
     rec = Recorder(rig, root, RecorderConfig(flush_interval_s=0.2{config}), mode="pump")
     world.add_post_step_hook(lambda w: rec.pump())
     def say(*parts):

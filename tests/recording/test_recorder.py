@@ -15,6 +15,7 @@ from farm_core.errors import ConfigurationError, DataError, DeviceError
 from farm_core.recording import Recorder, RecorderConfig, read_episode, read_meta, scan_episodes
 from farm_core.recording import channels as ch
 from farm_core.rig import Rig, RigConfig, build_rig
+from sim.rig import sim_world
 
 
 def small_rig(**sim: Any) -> Rig:
@@ -28,13 +29,13 @@ def rig() -> Iterator[Rig]:
     r.connect()
     yield r
     r.disconnect()
-    r.extras["world"].close()
+    sim_world(r).close()
 
 
 def record_pumped(rig: Rig, root: Path, seconds: float, **start: Any) -> Recorder:
     """A pump-mode recorder fed after every physics step of the synchronously stepped world."""
     rec = Recorder(rig, root, RecorderConfig(required=("camera", "tactile", "pose")), mode="pump")
-    world = rig.extras["world"]
+    world = sim_world(rig)
     rec.start(task=start.pop("task", "plant"), operator="tester", **start)
     hook = world.add_post_step_hook(lambda w: rec.pump())
     try:
@@ -45,7 +46,7 @@ def record_pumped(rig: Rig, root: Path, seconds: float, **start: Any) -> Recorde
 
 
 def test_records_every_stream_at_native_rate(rig: Rig, tmp_path: Path) -> None:
-    world = rig.extras["world"]
+    world = sim_world(rig)
     rec = record_pumped(rig, tmp_path, 1.0)
     live = rec.live_stats()
     assert live["tactile"].count >= 24 and live["tactile"].dropped_frames == 0
@@ -129,7 +130,7 @@ def test_missing_stream_fails_clearly(tmp_path: Path) -> None:
     r.camera = None
     with pytest.raises(ConfigurationError, match="lacks required stream"):
         Recorder(r, tmp_path, RecorderConfig(required=("camera", "tactile")))
-    r.extras["world"].close()
+    sim_world(r).close()
     # connected but silent (nobody steps the world): start fails naming the streams, and leaves nothing
     r2 = small_rig()
     r2.connect()
@@ -140,7 +141,7 @@ def test_missing_stream_fails_clearly(tmp_path: Path) -> None:
         assert list(tmp_path.iterdir()) == []
     finally:
         r2.disconnect()
-        r2.extras["world"].close()
+        sim_world(r2).close()
 
 
 def test_corrupted_mcap_is_reported(rig: Rig, tmp_path: Path) -> None:
@@ -176,7 +177,7 @@ def test_thread_mode_on_the_realtime_rig_taps_every_sample(tmp_path: Path) -> No
         published_during = r.pose.sample_count - published_before
     finally:
         r.disconnect()
-        r.extras["world"].close()
+        sim_world(r).close()
     for name in ("camera", "tactile", "pose", "gripper", "arm"):
         st = meta.streams[name]
         assert st.count > 0 and st.dropped_frames == 0, (name, st)
@@ -200,7 +201,7 @@ def test_feats_force_is_estimated_while_recording(rig: Rig, tmp_path: Path) -> N
     torch.manual_seed(0)
     est = ForceEstimator(FeatsUNet(), ForceNormalization((-0.05, -0.05, -0.3), (0.05, 0.05, 0.0)), backend="eager")
     pipeline = TactileForcePipeline(est)
-    world = rig.extras["world"]
+    world = sim_world(rig)
     rec = Recorder(rig, tmp_path, RecorderConfig(required=("tactile",)), [feats_force_stream(pipeline)], mode="pump")
     rec.start(task="plant")
     hook = world.add_post_step_hook(lambda w: rec.pump())

@@ -15,6 +15,7 @@ from app.services.activities import RolloutRequest, RolloutResult
 from app.services.errors import ConflictError
 from app.services.rig_runtime import RigRuntime, RuntimeEvent, RuntimeState
 from farm_core.rig import build_rig
+from sim.rig import sim_world
 from tests.api.conftest import TEST_RIG_TOML
 
 ESTOP_LIMIT_S = 0.050
@@ -32,7 +33,7 @@ def runtime(tmp_path: Path) -> Iterator[RigRuntime]:
 
 def test_starts_idle_with_a_streaming_rig(runtime: RigRuntime) -> None:
     assert runtime.state == RuntimeState.idle
-    assert runtime.rig is not None and runtime.rig.extras["world"].realtime
+    assert runtime.rig is not None and sim_world(runtime.rig).realtime
     n0 = runtime.snapshot().devices["tactile"]["samples"]
     deadline = time.monotonic() + 10
     while runtime.snapshot().devices["tactile"]["samples"] <= n0 + 2 and time.monotonic() < deadline:
@@ -43,7 +44,7 @@ def test_starts_idle_with_a_streaming_rig(runtime: RigRuntime) -> None:
 def test_estop_makes_the_rig_safe_within_50ms_while_it_streams(runtime: RigRuntime) -> None:
     rig = runtime.rig
     assert rig is not None and rig.gripper is not None and rig.arm is not None
-    world = rig.extras["world"]
+    world = sim_world(rig)
     events: list[RuntimeEvent] = []
     runtime.subscribe(events.append)
     took: list[float] = []

@@ -12,7 +12,7 @@ import pytest
 from farm_core.errors import ConfigurationError
 from farm_core.rig import build_rig
 from sim.devices import pose_from_xyz_rpy
-from sim.rig import build_sim_rig
+from sim.rig import build_sim_rig, sim_world
 from sim.world import SimWorld
 
 
@@ -20,7 +20,7 @@ def test_builtin_sim_rig_has_every_device_and_the_world() -> None:
     rig = build_rig("sim")
     assert rig.is_sim
     assert set(rig.devices()) == {"camera", "tactile", "pose", "gripper", "arm"}
-    world = rig.extras["world"]
+    world = sim_world(rig)
     assert isinstance(world, SimWorld)
     assert rig.clock is world
     assert rig.camera is not None and rig.camera.resolution == (848, 480)
@@ -33,7 +33,7 @@ def test_rig_file_settings_apply(tmp_path: Path) -> None:
     assert rig.name == "mysim"
     assert rig.camera is not None and rig.camera.resolution == (96, 96)
     with rig:
-        rig.extras["world"].step_for(0.1)
+        sim_world(rig).step_for(0.1)
         frame = rig.camera.read(timeout_s=1.0)
     assert frame.image.shape == (96, 96, 3)
 
@@ -52,18 +52,18 @@ def test_invalid_value_is_named() -> None:
 
 def test_timestep_setting_reaches_the_model() -> None:
     rig = build_sim_rig("sim", {"timestep": 0.001})
-    assert rig.extras["world"].timestep_s == pytest.approx(0.001)
+    assert rig.world.timestep_s == pytest.approx(0.001)
 
 
 def test_gripper_profile_velocity_setting_reaches_the_world() -> None:
-    world = build_sim_rig("sim", {}).extras["world"]
+    world = build_sim_rig("sim", {}).world
     assert world.config.gripper_profile_velocity_ticks_s == SimWorld().config.gripper_profile_velocity_ticks_s
     rig = build_sim_rig("sim", {"gripper_profile_velocity_ticks_s": 2000.0})
     assert rig.gripper is not None
     with rig.gripper:
         rig.gripper.set_goal_position(3000)
-        rig.extras["world"].step_for(0.5)
-        assert rig.extras["world"].gripper_profile_ticks() == pytest.approx(1000, abs=5)
+        rig.world.step_for(0.5)
+        assert rig.world.gripper_profile_ticks() == pytest.approx(1000, abs=5)
         assert rig.gripper.read(timeout_s=1.0).goal_position_ticks == 3000
     with pytest.raises(ConfigurationError, match=r"sim\.gripper_profile_velocity_ticks_s"):
         build_sim_rig("sim", {"gripper_profile_velocity_ticks_s": -5.0})
@@ -71,7 +71,7 @@ def test_gripper_profile_velocity_setting_reaches_the_world() -> None:
 
 def test_realtime_rig_streams_paced_to_the_wall_clock() -> None:
     rig = build_sim_rig("rt", {"realtime": True, "camera_width": 64, "camera_height": 48, "tactile_renderer": False})
-    world = rig.extras["world"]
+    world = rig.world
     assert not world.realtime
     with rig:
         assert world.realtime
@@ -93,7 +93,7 @@ def test_realtime_rig_streams_paced_to_the_wall_clock() -> None:
 def test_tracker_and_rigid_body_offsets_shape_the_pose_stream() -> None:
     offset = [0.1, -0.2, 0.3, 0.0, 0.0, 0.5]
     rig = build_sim_rig("sim", {"tracker_in_base_xyz_rpy": offset, "rigid_body_in_ee_xyz_rpy": [0, 0, -0.1, 0, 0, 0]})
-    world = rig.extras["world"]
+    world = rig.world
     assert rig.pose is not None
     with rig.pose:
         world.step_for(0.05)

@@ -148,7 +148,7 @@ def test_rig_tactile_frames_have_images_when_sim_tactile_has_a_renderer() -> Non
     rig = build_sim_rig("sim", {"camera_width": 64, "camera_height": 48})
     assert rig.tactile is not None
     with rig.tactile:
-        rig.extras["world"].step_for(0.05)
+        rig.world.step_for(0.05)
         frame = rig.tactile.read(timeout_s=1.0)
     if renderer is None:
         assert frame.image is None
@@ -157,7 +157,7 @@ def test_rig_tactile_frames_have_images_when_sim_tactile_has_a_renderer() -> Non
     off = build_sim_rig("sim", {"tactile_renderer": False})
     assert off.tactile is not None
     with off.tactile:
-        off.extras["world"].step_for(0.05)
+        off.world.step_for(0.05)
         assert off.tactile.read(timeout_s=1.0).image is None
 
 

@@ -17,7 +17,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.cli.arguments import int_at_least, non_negative_float, positive_float
 from app.cli.output import emit, progress
@@ -26,6 +26,9 @@ from farm_core.calibration.hand_eye import HandEyeConfig
 from farm_core.calibration.width_fit import MIN_SWEEP_STEPS
 from farm_core.errors import ConfigurationError
 from farm_core.rig.rig import Rig, build_rig
+
+if TYPE_CHECKING:
+    from sim.world import SimWorld
 
 
 def default_calibration_dir() -> Path:
@@ -88,13 +91,16 @@ def _need(rig: Rig, *kinds: str) -> None:
         raise ConfigurationError(f"rig '{rig.name}' has no {', '.join(missing)}: this calibration needs them")
 
 
-def _sim_world(rig: Rig) -> Any:
+def _sim_world(rig: Rig) -> SimWorld | None:
     """The simulated world of a sim rig, running in real time so that its devices stream (else None)."""
-    world = rig.extras.get("world")
-    if world is not None and hasattr(world, "set_realtime_autostart"):
-        world.set_realtime_autostart(1.0)
-        return world
-    return None
+    if not rig.is_sim:
+        return None
+    from sim.rig import SimRig  # the simulation is loaded for a simulated rig only
+
+    if not isinstance(rig, SimRig):
+        return None
+    rig.world.set_realtime_autostart(1.0)
+    return rig.world
 
 
 def run_width(args: argparse.Namespace) -> int:
@@ -104,7 +110,7 @@ def run_width(args: argparse.Namespace) -> int:
     out_dir = args.calibration_dir or default_calibration_dir()
     world = _sim_world(rig)
     # the simulated fingers carry markers of the model's size and offset
-    aruco = world.aruco_width_config(*rig.camera.resolution) if hasattr(world, "aruco_width_config") else None
+    aruco = world.aruco_width_config(*rig.camera.resolution) if world is not None else None
     with rig.gripper, rig.camera:
         flow = make_flow(
             "width",

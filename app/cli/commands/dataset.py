@@ -38,6 +38,15 @@ def register(sub: Any) -> None:
     b.add_argument("--force-source", choices=("auto", "feats", "gt"), default="auto")
     b.add_argument("--width-source", choices=("auto", "aruco", "gripper"), default="auto")
     b.add_argument("--gripper-closed-below-m", type=float, default=BuildConfig.gripper_closed_below_m)
+    b.add_argument(
+        "--image-size", type=int_at_least(8), default=BuildConfig.image_size, help="side (px) of the square images"
+    )
+    b.add_argument(
+        "--camera-zoom",
+        type=float,
+        default=BuildConfig.camera_zoom,
+        help="the wrist image shows the frame's central 1/ZOOM (1: the whole frame)",
+    )
     b.add_argument("--include-incomplete", action="store_true", help="also use episodes cut short by a crash")
     b.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     b.add_argument("--json", action="store_true", help="print one JSON object on standard output")
@@ -69,6 +78,8 @@ def run_build(args: argparse.Namespace) -> int:
     cfg = BuildConfig(
         sync=sync,
         gripper_closed_below_m=args.gripper_closed_below_m,
+        image_size=args.image_size,
+        camera_zoom=args.camera_zoom,
         include_incomplete=args.include_incomplete,
         overwrite=args.overwrite,
     )

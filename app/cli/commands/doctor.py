@@ -14,7 +14,7 @@ import argparse
 import os
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from farm_core.errors import ConfigurationError, FarmError
 from farm_core.rig.config import RigConfig, load_rig_config
 from farm_core.rig.registry import driver_factory
 from farm_core.rig.rig import build_rig
+
+if TYPE_CHECKING:
+    from sim.world import SimWorld
 
 
 def register(sub: Any) -> None:
@@ -119,12 +122,14 @@ def diagnose_config(cfg: RigConfig, timeout_s: float = 10.0) -> dict[str, Any]:
     """The doctor report for a parsed rig (see :func:`diagnose`)."""
     report: dict[str, Any] = {"rig": cfg.name, "kind": cfg.kind, "devices": {}}
     devices: dict[str, tuple[str, Device[Any] | None, str | None]] = {}
-    world: Any = None
+    world: SimWorld | None = None
     if cfg.kind == "sim":
+        from sim.rig import SimRig  # build_rig has loaded the simulation for this rig already
+
         rig = build_rig(cfg)
         # the simulated devices stream only while the world runs: let it run in real time for the checks
-        world = rig.extras.get("world")
-        if world is not None and hasattr(world, "set_realtime_autostart"):
+        if isinstance(rig, SimRig):
+            world = rig.world
             world.set_realtime_autostart(1.0)
         for kind, sim_dev in rig.devices().items():
             devices[kind] = ("sim", sim_dev, None)
@@ -153,7 +158,7 @@ def diagnose_config(cfg: RigConfig, timeout_s: float = 10.0) -> dict[str, Any]:
             )
         progress(f"doctor: {kind}: {entry['state']}: {entry['message']}")
         report["devices"][kind] = entry
-    if world is not None and hasattr(world, "close"):
+    if world is not None:
         world.close()
     if not devices:
         raise ConfigurationError(f"rig '{cfg.name}' configures no devices")

@@ -23,6 +23,7 @@ from farm_core.recording import Recorder, RecorderConfig, scan_episodes
 from farm_core.recording.summary import episode_summary
 from farm_core.rig import Rig, build_rig, load_rig_config
 from sim.recording import ExpertDemoPlan, record_expert_demos, sim_rig_settings
+from sim.rig import SimRig
 from sim.tasks.registry import TASK_NAMES
 
 
@@ -83,7 +84,7 @@ def record_timed(args: argparse.Namespace) -> dict[str, Any]:
 
 def _record_on(rig: Rig, args: argparse.Namespace) -> dict[str, Any]:
     rig.connect()
-    world = rig.extras.get("world")
+    world = rig.world if isinstance(rig, SimRig) else None
     started_rt = False
     if world is not None and not world.realtime:
         world.start_realtime()

@@ -190,6 +190,7 @@ def demonstration_facts(dataset: str | Path) -> dict[str, Any]:
         "width_source": ctx.width_source,
         "gripper_closed_below_m": ctx.gripper_closed_below_m,
         "camera_size": list(ctx.camera_size),
+        "camera_zoom": ctx.camera_zoom,
         "force_estimator": ctx.force_estimator,
         "n_demos": len(ctx.forces),
         "dataset": str(dataset),

@@ -1,4 +1,4 @@
-"""A small simulated gripper/arm plant for control tests, benchmarks and controller tuning.
+"""A small simulated gripper/arm model for control tests, benchmarks and controller tuning.
 
 This is not the MuJoCo rig (``sim.rig``); it is a fast analytic model that implements the same device
 interfaces so the controller and the policy runner can be exercised anywhere:
@@ -8,12 +8,12 @@ interfaces so the controller and the policy runner can be exercised anywhere:
   linear spring of stiffness ``object_stiffness_n_per_m``. The fingers relax towards the static equilibrium
   with time constant ``servo_time_constant_s`` (the XL430's internal PD). The contact force is reported in
   the FEATS sign convention (negative when pressing).
-- :class:`PlantTactile`: a tactile sensor twin publishing frames at 25 Hz whose ground-truth grid
+- :class:`SpringTactile`: a tactile sensor twin publishing frames at 25 Hz whose ground-truth grid
   (``grid_gt_n``) carries the contact force spread over a patch.
 - :class:`KinematicArm`: a Cartesian arm that moves towards the streamed target at a bounded speed and
   reports an external wrench given by a callback.
-- :class:`ManualClock` and :class:`SpringPlant`, which advances all of them together, either stepped
-  (:meth:`SpringPlant.advance`) or in real time on a thread (:meth:`SpringPlant.start_realtime`).
+- :class:`ManualClock` and :class:`SpringModel`, which advances all of them together, either stepped
+  (:meth:`SpringModel.advance`) or in real time on a thread (:meth:`SpringModel.start_realtime`).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ class SpringContactGripper(Gripper):
 
     def __init__(
         self,
-        name: str = "plant.gripper",
+        name: str = "spring.gripper",
         params: SpringGripperParams | None = None,
         width_map: WidthMap = DEFAULT_WIDTH_MAP,
         clock: Clock | None = None,
@@ -195,7 +195,7 @@ class SpringContactGripper(Gripper):
         self._publish(state)
 
 
-#: the contact patch of :class:`PlantTactile` in grid cells (rows, cols), centred on the pad
+#: the contact patch of :class:`SpringTactile` in grid cells (rows, cols), centred on the pad
 PATCH_CELLS = (8, 8)
 
 
@@ -209,10 +209,10 @@ def patch_grid(force_n: tuple[float, float, float], patch: tuple[int, int] = PAT
     return grid
 
 
-class PlantTactile(TactileSensor):
+class SpringTactile(TactileSensor):
     """Tactile twin: :meth:`emit` publishes a frame whose ``grid_gt_n`` holds the given contact force."""
 
-    def __init__(self, name: str = "plant.tactile", clock: Clock | None = None, rate_hz: float = 25.0) -> None:
+    def __init__(self, name: str = "spring.tactile", clock: Clock | None = None, rate_hz: float = 25.0) -> None:
         super().__init__(name, clock)
         self._rate_hz = rate_hz
 
@@ -249,7 +249,7 @@ class KinematicArm(Arm):
 
     def __init__(
         self,
-        name: str = "plant.arm",
+        name: str = "spring.arm",
         clock: Clock | None = None,
         T_base_ee0: FloatArray | None = None,
         max_linear_speed_m_s: float = 0.5,
@@ -329,18 +329,18 @@ class KinematicArm(Arm):
         self._publish(ArmState(t_ns=self.clock.now_ns(), T_base_ee=T, wrench_ee=wrench, seq=self.sample_count))
 
 
-class SpringPlant:
-    """Advances a :class:`SpringContactGripper`, :class:`PlantTactile` and :class:`KinematicArm` together.
+class SpringModel:
+    """Advances a :class:`SpringContactGripper`, :class:`SpringTactile` and :class:`KinematicArm` together.
 
     ``physics_dt_s``: integration step; tactile frames are published every ``1 / tactile.rate_hz``.
     Use :meth:`advance` with a :class:`ManualClock` (stepped simulation), or :meth:`start_realtime` with
-    the host clock (a thread advances the plant in wall-clock time).
+    the host clock (a thread advances the model in wall-clock time).
     """
 
     def __init__(
         self,
         gripper: SpringContactGripper,
-        tactile: PlantTactile,
+        tactile: SpringTactile,
         arm: KinematicArm,
         clock: Clock,
         physics_dt_s: float = 0.005,
@@ -369,7 +369,7 @@ class SpringPlant:
     def advance(self, dt_s: float) -> None:
         """Stepped mode: integrate ``dt_s`` seconds (in physics steps) and move the manual clock along."""
         if not isinstance(self.clock, ManualClock):
-            raise ConfigurationError("SpringPlant.advance needs a ManualClock; use start_realtime() otherwise")
+            raise ConfigurationError("SpringModel.advance needs a ManualClock; use start_realtime() otherwise")
         with self._lock:
             remaining = dt_s
             while remaining > 1e-12:
@@ -380,12 +380,12 @@ class SpringPlant:
                 remaining -= h
 
     def start_realtime(self) -> None:
-        """Real-time mode: a daemon thread advances the plant on the host clock until :meth:`stop`."""
+        """Real-time mode: a daemon thread advances the model on the host clock until :meth:`stop`."""
         if self._thread is not None:
             return
         self._stop.clear()
         self._next_frame_ns = self.clock.now_ns() + self._frame_period_ns
-        self._thread = threading.Thread(target=self._realtime_loop, name="spring-plant", daemon=True)
+        self._thread = threading.Thread(target=self._realtime_loop, name="spring-model", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
@@ -410,32 +410,31 @@ class SpringPlant:
                 self._maybe_emit()
 
 
-def build_plant_rig(
+def build_spring_rig(
     params: SpringGripperParams | None = None,
     realtime: bool = False,
     T_base_ee0: FloatArray | None = None,
     wrench_fn: WrenchFn | None = None,
     arm_max_linear_speed_m_s: float = 0.5,
-) -> tuple[Rig, SpringPlant]:
-    """A :class:`~farm_core.rig.rig.Rig` with the plant's gripper, tactile sensor and arm (not connected).
+) -> tuple[Rig, SpringModel]:
+    """A :class:`~farm_core.rig.rig.Rig` with the model's gripper, tactile sensor and arm (not connected).
 
-    ``realtime`` False: a :class:`ManualClock` drives everything (advance with ``plant.advance``);
-    True: the host clock (start the plant thread with ``plant.start_realtime()`` after connecting).
+    ``realtime`` False: a :class:`ManualClock` drives everything (advance with ``model.advance``);
+    True: the host clock (start the model thread with ``model.start_realtime()`` after connecting).
     """
     clock: Clock = MonotonicClock() if realtime else ManualClock()
     gripper = SpringContactGripper(params=params, clock=clock)
-    tactile = PlantTactile(clock=clock)
+    tactile = SpringTactile(clock=clock)
     arm = KinematicArm(
         clock=clock, T_base_ee0=T_base_ee0, wrench_fn=wrench_fn, max_linear_speed_m_s=arm_max_linear_speed_m_s
     )
-    plant = SpringPlant(gripper, tactile, arm, clock)
+    model = SpringModel(gripper, tactile, arm, clock)
     rig = Rig(
-        name="spring-plant",
+        name="spring-model",
         clock=clock,
         tactile=tactile,
         gripper=gripper,
         arm=arm,
         is_sim=True,
-        extras={"plant": plant},
     )
-    return rig, plant
+    return rig, model

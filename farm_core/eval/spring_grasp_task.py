@@ -1,8 +1,8 @@
-"""A grasp-and-hold task on the analytic spring plant, in the Gymnasium-style task protocol.
+"""A grasp-and-hold task on the analytic spring model, in the Gymnasium-style task protocol.
 
-A compliant object (a "grape") sits between the fingers. Each :meth:`PlantGraspEnv.step` executes one
+A compliant object (a "grape") sits between the fingers. Each :meth:`SpringGraspEnv.step` executes one
 policy action at the policy rate: the pose goes to the arm (after the safety clamp), the gripper part to a
-:class:`~farm_core.control.dual_mode.DualModeController` that runs once per tactile frame while the plant
+:class:`~farm_core.control.dual_mode.DualModeController` that runs once per tactile frame while the model
 advances. Success: the normal force stays inside ``[hold_max_n, hold_min_n]`` (FEATS sign, e.g. -6..-2 N)
 for ``hold_s``; failure ``"crushed"`` when it goes below ``crush_n``; a truncated episode fails with
 ``"timeout"``. This is the control layer's own smoke task (the MuJoCo tasks live in ``sim.tasks``).
@@ -17,16 +17,16 @@ import numpy as np
 from farm_core.control.actions import ActionLayout
 from farm_core.control.dual_mode import DualModeConfig, DualModeController
 from farm_core.control.observation import RigSnapshot, VariantObservationBuilder, ground_truth_force
-from farm_core.control.plant import SpringGripperParams, build_plant_rig
 from farm_core.control.rotation import pose9_from_matrix
 from farm_core.control.safety import SafetyLimits
+from farm_core.control.spring_model import SpringGripperParams, build_spring_rig
 from farm_core.datasets.schema import FORCE_IMAGE, IMAGE_FEATURES, IMAGE_SIZE, Variant, check_variant
 from farm_core.devices.samples import FloatArray
 from farm_core.errors import ConfigurationError
 
 
 def grid_force_image(grid_n: FloatArray) -> np.ndarray:
-    """Plain force image for the plant task: each channel of the 3x24x32 grid scaled by its max |value|
+    """Plain force image for the spring grasp task: each channel of the 3x24x32 grid scaled by its max |value|
     to [0, 255] and resized to 96x96 (nearest). Not the dataset's normalisation; for smoke runs only."""
     g = np.asarray(grid_n, dtype=np.float64)
     img = np.zeros((g.shape[1], g.shape[2], 3))
@@ -39,7 +39,7 @@ def grid_force_image(grid_n: FloatArray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class PlantGraspConfig:
+class SpringGraspConfig:
     """Task parameters (SI, FEATS sign): hold window, crush limit, hold time, time limit, object."""
 
     hold_min_n: float = -2.0
@@ -54,20 +54,20 @@ class PlantGraspConfig:
 
     def __post_init__(self) -> None:
         if not self.crush_n < self.hold_max_n < self.hold_min_n < 0:
-            raise ConfigurationError("PlantGraspConfig needs crush_n < hold_max_n < hold_min_n < 0 (FEATS sign)")
+            raise ConfigurationError("SpringGraspConfig needs crush_n < hold_max_n < hold_min_n < 0 (FEATS sign)")
 
 
-class PlantGraspEnv:
+class SpringGraspEnv:
     """The grasp-and-hold task for one policy variant (its observation and action layouts)."""
 
     def __init__(
         self,
         variant: str = "farm",
-        config: PlantGraspConfig | None = None,
+        config: SpringGraspConfig | None = None,
         controller_config: DualModeConfig | None = None,
     ) -> None:
         self.variant: Variant = check_variant(variant)
-        self.config = config or PlantGraspConfig()
+        self.config = config or SpringGraspConfig()
         self.controller_config = controller_config or DualModeConfig()
         self.layout = ActionLayout.for_variant(self.variant)
         needs_force_image = FORCE_IMAGE in IMAGE_FEATURES[self.variant]
@@ -82,9 +82,9 @@ class PlantGraspEnv:
         params = SpringGripperParams(
             object_width_m=object_width_m, object_stiffness_n_per_m=c.object_stiffness_n_per_m, initial_width_m=0.08
         )
-        self.rig, self.plant = build_plant_rig(params, realtime=False, T_base_ee0=self.T_start)
+        self.rig, self.model = build_spring_rig(params, realtime=False, T_base_ee0=self.T_start)
         self.rig.connect()
-        self.gripper, self.arm, self.tactile = self.plant.gripper, self.plant.arm, self.plant.tactile
+        self.gripper, self.arm, self.tactile = self.model.gripper, self.model.arm, self.model.tactile
         self.controller = DualModeController(self.gripper, self.controller_config, scheme=self.layout.gripper_scheme)
         self.safety = SafetyLimits()
         self._t_s = 0.0
@@ -121,7 +121,7 @@ class PlantGraspEnv:
         self.rig.disconnect()
         width = c.object_width_m + float(self._rng.uniform(-1.0, 1.0)) * c.object_width_jitter_m
         self._build(width)
-        self.plant.advance(1.0 / self.tactile.rate_hz)
+        self.model.advance(1.0 / self.tactile.rate_hz)
         return self._obs(), self._info()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, object]]:
@@ -140,7 +140,7 @@ class PlantGraspEnv:
         t_end = self._t_s + period
         while self._t_s < t_end - 1e-9:
             h = min(frame_dt, t_end - self._t_s)
-            self.plant.advance(h)
+            self.model.advance(h)
             self._t_s += h
             frame = self.tactile.read_latest(1e9)
             if frame.seq != self._last_seq:
