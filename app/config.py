@@ -22,7 +22,10 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="FARM_", extra="ignore")
 
-    database_url: str = Field(default="sqlite:///./data/farm.db", description="SQLAlchemy URL of the metadata database")
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL of the metadata database (default: SQLite farm.db in the data directory)",
+    )
     data_dir: Path = Field(default=Path("./data"), description="root of episodes, datasets, jobs, checkpoints, trash")
     host: str = Field(default="127.0.0.1", description="address the API binds (loopback unless told otherwise)")
     port: int = Field(default=8000, ge=0, le=65535, description="API port")
@@ -49,6 +52,11 @@ class Settings(BaseSettings):
         "later, while Mesa renders, can crash the process (two LLVMs)",
     )
     max_concurrent_jobs: int = Field(default=1, ge=1, description="worker processes running at the same time")
+    checkpoint_import_dir: Path | None = Field(
+        default=None,
+        description="a folder besides the data directory whose checkpoints POST /checkpoints may register "
+        "(none: only those under the data directory)",
+    )
     shipped_dir: Path | None = Field(
         default=None,
         description="folder of shipped policies registered as checkpoints at start (default: the package's "
@@ -62,9 +70,10 @@ class Settings(BaseSettings):
         return path
 
     def resolved_database_url(self) -> str:
-        """The database URL; a relative SQLite path is made absolute and its folder created."""
-        url = self.database_url
+        """The database URL (unset: ``farm.db`` in the data directory, so that one ``FARM_DATA_DIR`` always
+        means one lab); a relative SQLite path is made absolute and its folder created."""
         prefix = "sqlite:///"
+        url = self.database_url or prefix + str(self.resolved_data_dir() / "farm.db")
         if url.startswith(prefix) and not url.startswith(prefix + "/") and ":memory:" not in url:
             path = Path(url[len(prefix) :]).expanduser().resolve()
             path.parent.mkdir(parents=True, exist_ok=True)

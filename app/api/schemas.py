@@ -18,6 +18,8 @@ Name = Field(min_length=1, max_length=256)
 #: a database id (positive, fits every backend's INTEGER)
 DbId = Annotated[int, Field(ge=1, le=2**31 - 1)]
 Notes = Field(default="", max_length=10_000)
+#: the shortest rollout a run may ask for (s): a few policy steps
+MIN_ROLLOUT_S = 0.1
 
 
 class Orm(BaseModel):
@@ -25,8 +27,12 @@ class Orm(BaseModel):
 
 
 class Input(BaseModel):
-    """Base of request bodies: no text field may hold a NUL character, which neither file paths nor
-    PostgreSQL text take (it would fail deep inside with a server error instead of a clear 422)."""
+    """Base of request bodies: strict types (no boolean for a number, no number for a boolean, no string
+    for either), text stripped of surrounding whitespace before its length is checked (a name of spaces
+    is empty), and no text field may hold a NUL character, which neither file paths nor PostgreSQL text
+    take (it would fail deep inside with a server error instead of a clear 422)."""
+
+    model_config = ConfigDict(strict=True, str_strip_whitespace=True)
 
     @field_validator("*", mode="after")
     @classmethod
@@ -232,7 +238,10 @@ class RunIn(Input):
     n_rollouts: int = Field(default=20, ge=1, le=1000)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     max_duration_s: float | None = Field(
-        default=None, gt=0, le=3600, description="cut each rollout after this much simulated time"
+        default=None,
+        ge=MIN_ROLLOUT_S,
+        le=3600,
+        description="cut each rollout after this much simulated time (s)",
     )
 
 

@@ -43,7 +43,8 @@ class CheckpointService:
             return c
 
     def register_checkpoint(self, actor: str, path: str, name: str | None, variant: str | None) -> Checkpoint:
-        """Register a checkpoint folder trained elsewhere (safetensors + JSON config)."""
+        """Register a checkpoint folder trained elsewhere (safetensors + JSON config) that lies under the data
+        directory or ``checkpoint_import_dir``: a client cannot make the server read any folder it names."""
         if "\x00" in path:
             raise InvalidRequestError("checkpoint path must not contain NUL characters")
         try:
@@ -51,6 +52,12 @@ class CheckpointService:
             found = find_checkpoints(folder)
         except (OSError, RuntimeError) as err:  # no such user for ~name, a name too long, no permission
             raise InvalidRequestError(f"checkpoint path '{path}' cannot be read: {err}") from None
+        roots = self._import_roots()
+        if not any(folder.is_relative_to(root) for root in roots):
+            raise InvalidRequestError(
+                f"{folder} is outside the folders checkpoints are registered from ({', '.join(map(str, roots))}): "
+                "copy it under the data directory or set FARM_CHECKPOINT_IMPORT_DIR"
+            )
         if not found or folder not in found:
             raise InvalidRequestError(f"{folder} is not a checkpoint folder (needs *.safetensors and a JSON config)")
         if variant is not None:
@@ -63,6 +70,13 @@ class CheckpointService:
             s.flush()
             add_audit(s, actor, "checkpoint.register", "checkpoint", c.id)
             return c
+
+    def _import_roots(self) -> list[Path]:
+        """The folders under which a client may name a checkpoint: the data directory and the import root."""
+        roots = [self.settings.resolved_data_dir()]
+        if self.settings.checkpoint_import_dir is not None:
+            roots.append(self.settings.checkpoint_import_dir.expanduser().resolve())
+        return roots
 
     def register_shipped_policies(self) -> list[Checkpoint]:
         """A checkpoint row per shipped policy (:mod:`farm_core.policy.shipped`), keyed by its ``shipped:NAME``

@@ -118,10 +118,14 @@ def test_an_unreadable_checkpoint_path_is_a_422_not_a_500(api: httpx.Client, pat
 def test_a_run_whose_checkpoint_is_gone_does_not_start(
     live_server: LiveServer, api: httpx.Client, tmp_path: Path
 ) -> None:
-    folder = tmp_path / "ckpt"
-    folder.mkdir()
+    folder = live_server.settings.data_dir / "imports" / "ckpt"
+    folder.mkdir(parents=True)
     (folder / "model.safetensors").write_bytes(b"")
     (folder / "config.json").write_text("{}")
+    outside = tmp_path / "ckpt"
+    shutil.copytree(folder, outside)
+    refused = api.post("/api/v1/checkpoints", json={"path": str(outside), "variant": "farm"})
+    assert refused.status_code == 422 and "outside the folders" in refused.json()["detail"], refused.text
     ck = api.post("/api/v1/checkpoints", json={"path": str(folder), "variant": "farm"})
     assert ck.status_code == 201, ck.text
     body = {"name": "gone", "task": "grape", "policy": "checkpoint", "checkpoint_id": ck.json()["id"], "n_rollouts": 1}
@@ -189,3 +193,44 @@ def test_a_delete_the_database_does_not_take_puts_the_files_back(
     assert live_server.lab.episodes.get_episode(saved["id"]).deleted_at is None
     assert api.delete(f"/api/v1/episodes/{saved['id']}").status_code == 200  # and it can be deleted after all
     assert api.post(f"/api/v1/episodes/{saved['id']}/restore").status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("path", "body", "field"),
+    [
+        ("/api/v1/deployment-runs", {"name": "r", "task": "grape", "policy": "expert", "seed": False}, "seed"),
+        (
+            "/api/v1/deployment-runs",
+            {"name": "r", "task": "grape", "policy": "expert", "n_rollouts": "3"},
+            "n_rollouts",
+        ),
+        (
+            "/api/v1/deployment-runs",
+            {"name": "r", "task": "grape", "policy": "expert", "max_duration_s": 5e-324},
+            "max_duration_s",
+        ),
+        ("/api/v1/deployment-runs", {"name": "   ", "task": "grape", "policy": "expert"}, "name"),
+        ("/api/v1/sessions", {"name": " \t ", "task": "grape"}, "name"),
+    ],
+)
+def test_loose_bodies_are_refused_and_create_nothing(
+    live_server: LiveServer, api: httpx.Client, path: str, body: dict[str, Any], field: str
+) -> None:
+    before = {m: _count(live_server, m) for m in (DemoSession, AuditEvent)}
+    runs = len(api.get("/api/v1/deployment-runs").json())
+    r = api.post(path, json=body)
+    assert r.status_code == 422 and field in r.json()["detail"], r.text
+    assert {m: _count(live_server, m) for m in (DemoSession, AuditEvent)} == before
+    assert len(api.get("/api/v1/deployment-runs").json()) == runs
+
+
+def test_a_label_takes_a_boolean_only_and_names_are_stripped(live_server: LiveServer, api: httpx.Client) -> None:
+    r = api.post("/api/v1/sessions", json={"name": "  strict one  ", "task": "grape", "operator": " ana "})
+    assert r.status_code == 201, r.text
+    assert (r.json()["name"], r.json()["operator"]) == ("strict one", "ana")
+    saved = _recorded_episode(api, r.json()["id"], "save")
+    bad = api.put(f"/api/v1/episodes/{saved['id']}/label", json={"success": 0})
+    assert bad.status_code == 422 and "success" in bad.json()["detail"], bad.text
+    assert api.get(f"/api/v1/episodes/{saved['id']}").json()["success"] is None
+    good = api.put(f"/api/v1/episodes/{saved['id']}/label", json={"success": True})
+    assert good.status_code == 200 and good.json()["success"] is True

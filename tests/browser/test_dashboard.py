@@ -204,6 +204,11 @@ def test_train_a_smoke_policy_and_see_progress(page: Page, shots: Path) -> None:
     page.get_by_test_id("nav-training").click()
     page.get_by_test_id("train-dataset").select_option(index=1)
     page.get_by_test_id("train-preset").select_option("smoke")
+    jobs_before = page.locator("[data-testid^=job-status-]").count()
+    page.get_by_test_id("train-steps").fill("abc")  # said, not sent as the preset's default
+    page.get_by_test_id("train-start").click()
+    expect(page.locator("p.error")).to_contain_text("positive whole number")
+    expect(page.locator("[data-testid^=job-status-]")).to_have_count(jobs_before)
     page.get_by_test_id("train-steps").fill("30")
     page.get_by_test_id("train-start").click()
     page.wait_for_timeout(1000)

@@ -32,7 +32,10 @@ export function TrainingPage() {
           onClick={() =>
             act.run(async () => {
               if (datasetId === null) throw new Error("choose a ready dataset");
-              const job = await call(api.POST("/api/v1/jobs", { body: { dataset_id: datasetId, preset, steps: steps ? Number(steps) : null } }));
+              const text = steps.trim();
+              // empty means the preset's default; anything else must be a whole number of steps
+              if (text && !/^[1-9][0-9]*$/.test(text)) throw new Error(`steps must be a positive whole number, not "${text}"`);
+              const job = await call(api.POST("/api/v1/jobs", { body: { dataset_id: datasetId, preset, steps: text ? Number(text) : null } }));
               setSelected(job.id);
               await jobs.reload();
             })
