@@ -87,6 +87,14 @@ class RuntimeSnapshot:
     live_stats: dict[str, Any]
 
 
+def _safety_call(what: str, fn: Callable[[], None]) -> None:
+    """One e-stop device call; a failure is logged, never raised (the other call must still run)."""
+    try:
+        fn()
+    except Exception:
+        log.exception("e-stop: %s failed", what)
+
+
 EpisodeCallback = Callable[[EpisodeEnd], None]
 RolloutCallback = Callable[[RolloutResult], None]
 RunFinishedCallback = Callable[[int, str, str | None], None]  # run_id, status, error
@@ -127,8 +135,11 @@ class RigRuntime:
         self._estop_at_ns: int | None = None
         self._listeners: list[Callable[[RuntimeEvent], None]] = []
         self._safety_threads: list[threading.Thread] = []
-        #: how long an e-stop waits for the device calls before it answers (they go on afterwards)
-        self.estop_wait_s = 0.030
+        #: how long an e-stop waits for the device calls before it answers (they go on afterwards): long
+        #: enough for a gripper's torque-off write and an arm's stop, far below the API's one-second bound
+        self.estop_wait_s = 0.25
+        #: the same for a rig with its own non-blocking emergency stop (``rig.estop``), which has run first
+        self.estop_wait_stopped_s = 0.030
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -280,8 +291,9 @@ class RigRuntime:
         return took_s
 
     def _make_safe(self) -> None:
-        """Gripper torque off and arm stopped. Device calls run on a safety thread (a driver may wait for a
-        lock of its own); this waits for them up to :attr:`estop_wait_s`."""
+        """Gripper torque off and arm stopped. The two device calls run on safety threads of their own, side by
+        side (a driver may wait for a lock of its own, and the arm's stop waits until it rests); this waits
+        for both up to :attr:`estop_wait_s`, so that the answer normally confirms a safe rig."""
         rig = self.rig
         if rig is None:
             return
@@ -289,24 +301,25 @@ class RigRuntime:
             # a rig that can stop without waiting (the simulated one: for its physics step lock, held through
             # renders) does so first
             rig.estop.emergency_stop()
-
-        def run() -> None:
-            if rig.gripper is not None and rig.gripper.connected:
-                try:
-                    rig.gripper.set_torque(False)
-                except Exception:
-                    log.exception("e-stop: gripper torque off failed")
-            if rig.arm is not None and rig.arm.connected:
-                try:
-                    rig.arm.stop()
-                except Exception:
-                    log.exception("e-stop: arm stop failed")
-
-        th = threading.Thread(target=run, name="farm-estop", daemon=True)
+        calls: list[tuple[str, Callable[[], None]]] = []
+        if rig.gripper is not None and rig.gripper.connected:
+            gripper = rig.gripper
+            calls.append(("gripper torque off", lambda: gripper.set_torque(False)))
+        if rig.arm is not None and rig.arm.connected:
+            calls.append(("arm stop", rig.arm.emergency_stop))
+        threads = [
+            threading.Thread(target=_safety_call, args=(what, fn), name=f"farm-estop-{i}", daemon=True)
+            for i, (what, fn) in enumerate(calls)
+        ]
         with self._state_lock:
-            self._safety_threads.append(th)
-        th.start()
-        th.join(self.estop_wait_s)
+            self._safety_threads.extend(threads)
+        for th in threads:
+            th.start()
+        # a rig that stopped itself above is safe already: its device calls only repeat that
+        wait_s = self.estop_wait_stopped_s if rig.estop is not None else self.estop_wait_s
+        deadline = time.monotonic() + wait_s
+        for th in threads:
+            th.join(max(0.0, deadline - time.monotonic()))
 
     def _join_safety(self, timeout_s: float) -> None:
         with self._state_lock:

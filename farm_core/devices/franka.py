@@ -51,17 +51,17 @@ class FrankySettings(BaseModel):
     state_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
     reachability_timeout_s: float = Field(default=2.0, gt=0.0)
     #: how long :meth:`FrankyArm.stop` blends the tracker's torque into franky's damping-only stop (s)
-    stop_ramp_s: float = Field(default=0.05, gt=0.0, le=1.0)
+    stop_ramp_s: float = Field(default=0.02, gt=0.0, le=1.0)
     #: the joint damping that brings the arm to rest in that stop, shoulder to wrist (N m s / rad); franky's
     #: default (14 on every joint) lets an arm moving at 4 cm/s run on for centimetres
     stop_damping_nms_per_rad: tuple[float, float, float, float, float, float, float] = (
-        60.0,
-        60.0,
-        60.0,
-        60.0,
+        150.0,
+        150.0,
+        150.0,
+        150.0,
+        40.0,
+        40.0,
         20.0,
-        20.0,
-        10.0,
     )
 
 
@@ -315,6 +315,13 @@ class FrankyArm(Arm):
                     self._set_error(f"stop: {err}")
             finally:
                 self._motion = None
+
+    def emergency_stop(self) -> None:
+        """Stop (:meth:`stop`) and refuse every target until :meth:`recover`: ``send_target`` would
+        otherwise start a new tracker on the next target a thread still streams."""
+        # the flag alone (not _set_error, which drops the tracker that stop() first aims at the pose)
+        self._error = "emergency stop: recover() to move again"
+        self.stop()
 
     def recover(self) -> None:
         """Run the robot's automatic error recovery and accept targets again."""

@@ -117,6 +117,12 @@ class Arm(Device[ArmState]):
     def stop(self) -> None:
         """Stop motion now and hold the current pose."""
 
+    def emergency_stop(self) -> None:
+        """Stop motion now and refuse targets until :meth:`recover` (the e-stop: a target that a thread
+        still sends after it must not start the arm again). The default stops; a driver that would
+        restart on the next target latches."""
+        self.stop()
+
     @property
     @abstractmethod
     def error(self) -> str | None:

@@ -95,3 +95,21 @@ def test_record_writes_a_persons_episode_with_force_from_the_emulated_rig(
     streams = summary["episodes"][0]["streams"]
     assert {"camera", "tactile", "pose", "gripper", "arm", "force"} <= set(streams), streams
     assert all(streams[k]["count"] > 0 for k in ("camera", "tactile", "pose", "gripper", "arm", "force"))
+
+
+def test_the_estop_benchmark_times_torque_off_and_the_arm_at_rest(
+    emulated_source_episode: Path, tmp_path: Path
+) -> None:
+    rig = emulated_rig_file(tmp_path, emulated_source_episode)
+    argv = [sys.executable, "-m", "app.cli.main", "bench", "estop", "--rig", str(rig), "--trials", "2", "--json"]
+    env = dict(os.environ, MUJOCO_GL="egl", FARM_DATA_DIR=str(tmp_path / "data"))
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["bench"] == "estop" and report["target_ms"] == 50.0 and len(report["trials"]) == 2
+    for trial in report["trials"]:
+        # the motor's own register went to torque off and the arm came to rest within the watch
+        assert trial["torque_off_ms"] is not None and trial["arm_rest_ms"] is not None, trial
+        assert 0.0 <= trial["answer_ms"] <= trial["torque_off_ms"] + 1e3
+        assert trial["arm_travel_mm"] >= 0.0
+    assert isinstance(report["meets_target"], bool)

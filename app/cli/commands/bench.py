@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import Any, Protocol
 
-from app.bench import api, control, feats, policy, record, sim, stream
+from app.bench import api, control, estop, feats, policy, record, sim, stream
 from app.cli.output import emit
 
 
@@ -28,6 +28,7 @@ BENCHES: dict[str, Bench] = {
     "record": record,
     "sim": sim,
     "api": api,
+    "estop": estop,
 }
 
 
