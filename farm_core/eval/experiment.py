@@ -17,12 +17,13 @@ import logging
 import math
 import shutil
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
+from farm_core.datasets.images import check_camera_zoom
 from farm_core.datasets.schema import VARIANTS, check_variant
 from farm_core.errors import ConfigurationError, DataError
 from farm_core.eval.evaluation import write_json
@@ -50,9 +51,10 @@ class ExperimentProfile:
     """Sizes of one run of the experiment.
 
     ``demo_max_s``: expert episodes are cut after this much simulated time and kept (None: full episodes,
-    only successful ones kept). ``train_preset``/``train_steps``/``train_batch_size``: the policy preset
-    and its overrides. ``rollout_max_s``: rollouts are cut (failure ``timeout``) after this much simulated
-    time (None: the task's own limit).
+    only successful ones kept). ``camera_zoom``: the wrist images' centre zoom per task (``farm dataset
+    build --camera-zoom``; a task not named: the whole frame). ``train_preset``/``train_steps``/
+    ``train_batch_size``: the policy preset and its overrides. ``rollout_max_s``: rollouts are cut (failure
+    ``timeout``) after this much simulated time (None: the task's own limit).
     """
 
     name: str
@@ -60,6 +62,7 @@ class ExperimentProfile:
     variants: tuple[str, ...] = VARIANTS
     demos_per_task: int = 30
     demo_max_s: float | None = None
+    camera_zoom: Mapping[str, float] = field(default_factory=dict)
     train_preset: str = "paper"
     train_steps: int | None = None
     train_batch_size: int | None = None
@@ -81,6 +84,10 @@ class ExperimentProfile:
             check_variant(v)
         if self.demos_per_task < 1 or self.rollouts < 1:
             raise ConfigurationError("a profile needs at least one demonstration per task and one rollout")
+        for task, zoom in self.camera_zoom.items():
+            if task not in TASKS:
+                raise ConfigurationError(f"camera_zoom names an unknown task '{task}'")
+            check_camera_zoom(zoom)
         if self.eval_mode not in ("env", "runner"):
             raise ConfigurationError(f"eval_mode must be 'env' or 'runner', got {self.eval_mode!r}")
 
@@ -88,6 +95,7 @@ class ExperimentProfile:
         d = asdict(self)
         d["tasks"] = list(self.tasks)
         d["variants"] = list(self.variants)
+        d["camera_zoom"] = dict(self.camera_zoom)
         return d
 
     def fingerprint(self) -> str:
@@ -115,11 +123,13 @@ PROFILES: dict[str, ExperimentProfile] = {
         rollout_max_s=1.6,
     ),
     # the whole experiment on a 2-core CPU in under 10 hours: more demonstrations than the paper's 30 (the
-    # CPU preset's small network needs them, docs/policies.md), its policy preset, 20 rollouts each on the
-    # deployment path (the policy runner, FEATS force, ArUco width, the chunk latency of this machine)
+    # CPU preset's small network needs them, docs/policies.md), wrist images zoomed where the object sits
+    # between the fingers (the plant task needs the pot at the frame's edge), its policy preset, 20 rollouts
+    # each on the deployment path (the policy runner, FEATS force, ArUco width, this machine's chunk latency)
     "cpu": ExperimentProfile(
         name="cpu",
-        demos_per_task=60,
+        demos_per_task=150,
+        camera_zoom={"grape": 2.0, "screw": 2.0},
         train_preset="cpu",
         rollouts=20,
         eval_seed=100_000,
@@ -327,11 +337,11 @@ def _record_stage(backend: ExperimentBackend, profile: ExperimentProfile, task: 
     return {"dir": str(demos_dir), "n_episodes": n, "n_success": summary.get("n_success")}
 
 
-def _build_stage(variant: str, demos_dir: Path, ds_dir: Path) -> dict[str, Any]:
+def _build_stage(variant: str, demos_dir: Path, ds_dir: Path, camera_zoom: float) -> dict[str, Any]:
     """Build the variant's dataset from the task's demonstrations."""
     from farm_core.datasets.build import BuildConfig, build_dataset
 
-    r = build_dataset(variant, demos_dir, ds_dir, BuildConfig(overwrite=True))
+    r = build_dataset(variant, demos_dir, ds_dir, BuildConfig(camera_zoom=camera_zoom, overwrite=True))
     return {"dir": str(ds_dir), "n_episodes": r.n_episodes, "n_steps": r.n_steps}
 
 
@@ -431,7 +441,8 @@ def run_experiment(
             ds_dir = root / "datasets" / task / variant
             train_dir = root / "train" / task / variant
             eval_dir = root / "eval" / task / variant
-            stage(f"build/{task}/{variant}", partial(_build_stage, variant, demos_dir, ds_dir))
+            zoom = profile.camera_zoom.get(task, 1.0)
+            stage(f"build/{task}/{variant}", partial(_build_stage, variant, demos_dir, ds_dir, zoom))
             stage(f"train/{task}/{variant}", partial(_train_stage, profile, variant, ds_dir, train_dir, device))
             ev = stage(
                 f"eval/{task}/{variant}", partial(_eval_stage, backend, profile, task, variant, train_dir, eval_dir)

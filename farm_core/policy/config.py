@@ -208,6 +208,7 @@ POLICY_PRESETS: dict[Preset, dict[str, Any]] = {
     "cpu": {
         "vision_backbone": "tiny",
         "tiny_channels": (16, 32, 32),
+        "tiny_strides": (2, 2, 1),
         "spatial_softmax_num_keypoints": 8,
         "crop_shape": (96, 96),
         "crop_is_random": False,
@@ -216,6 +217,7 @@ POLICY_PRESETS: dict[Preset, dict[str, Any]] = {
         "prediction_type": "sample",
         "norm_min_range": 0.02,
         "relative_position_actions": True,
+        "inference_noise_scale": 0.0,
     },
 }
 TRAIN_PRESETS: dict[Preset, dict[str, Any]] = {
@@ -300,6 +302,10 @@ def policy_config_from_features(
         **POLICY_PRESETS[p],
         **overrides,
     }
+    preset_strides = POLICY_PRESETS[p].get("tiny_strides")
+    if preset_strides and "tiny_channels" in overrides and "tiny_strides" not in overrides:
+        # other layers than the preset's keep its last stride (the keypoint map's resolution), 2 before it
+        d["tiny_strides"] = (2,) * (len(d["tiny_channels"]) - 1) + (preset_strides[-1],)
     return policy_config_from_dict(d)
 
 

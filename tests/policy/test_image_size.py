@@ -82,3 +82,11 @@ def test_strides_that_do_not_match_the_layers_are_refused() -> None:
         policy_config_from_features("vision-only", feats, "smoke", tiny_channels=(8, 16), tiny_strides=(2,))
     with pytest.raises(ConfigurationError, match="tiny_strides"):
         policy_config_from_features("vision-only", feats, "smoke", tiny_channels=(8, 16), tiny_strides=(2, 3))
+
+
+def test_the_cpu_preset_keeps_its_fine_keypoint_map_when_the_layers_are_overridden() -> None:
+    feats = variant_schema("farm").features
+    assert policy_config_from_features("farm", feats, "cpu").tiny_strides == (2, 2, 1)
+    assert policy_config_from_features("farm", feats, "cpu", tiny_channels=(8, 16)).tiny_strides == (2, 1)
+    both = policy_config_from_features("farm", feats, "cpu", tiny_channels=(8, 16), tiny_strides=(2, 2))
+    assert both.tiny_strides == (2, 2)
