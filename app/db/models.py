@@ -65,7 +65,9 @@ class TokenKind(StrEnum):
     login = "login"  # one-time, exchanged for an api token at /api/v1/auth/login
 
 
-class Rig(Base):
+class RigRecord(Base):
+    """A rig the lab has run on (its row; the devices themselves are farm_core.rig.Rig)."""
+
     __tablename__ = "rigs"
 
     id: Mapped[int] = mapped_column(primary_key=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 from sqlalchemy import select
 
 from app.config import Settings
-from app.db.models import Rig, Task
+from app.db.models import RigRecord, Task
 from app.db.session import Database
 from app.services.audit import AuditLog, add_audit
 from app.services.checkpoints import CheckpointService
@@ -71,9 +71,9 @@ class Lab:
                 if s.scalar(select(Task).where(Task.name == task_name)) is None:
                     s.add(Task(name=task_name, description=entry.description))
             name = "sim" if self.settings.rig == "sim" else Path(self.settings.rig).stem
-            if s.scalar(select(Rig).where(Rig.name == name)) is None:
+            if s.scalar(select(RigRecord).where(RigRecord.name == name)) is None:
                 kind = "sim" if self.settings.rig == "sim" else "hardware"
-                s.add(Rig(name=name, kind=kind, spec=self.settings.rig))
+                s.add(RigRecord(name=name, kind=kind, spec=self.settings.rig))
         self.recover_after_crash()
         self.checkpoints.register_shipped_policies()
         if self.settings.preload_policy_stack:

@@ -6,7 +6,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.base import utcnow
-from app.db.models import DemoSession, Episode, Rig, Task
+from app.db.models import DemoSession, Episode, RigRecord, Task
 from app.db.session import Database
 from app.services.audit import AuditLog, add_audit
 from app.services.errors import ConflictError, InvalidRequestError, NotFoundError
@@ -38,7 +38,7 @@ class SessionService:
     def create_session(self, actor: str, name: str, task: str, operator: str, notes: str) -> DemoSession:
         with self.db.session() as s:
             t = find_task(s, task)
-            rig = s.scalar(select(Rig).order_by(Rig.id.desc()))
+            rig = s.scalar(select(RigRecord).order_by(RigRecord.id.desc()))
             row = DemoSession(name=name, task_id=t.id, rig_id=rig.id if rig else None, operator=operator, notes=notes)
             s.add(row)
             s.flush()

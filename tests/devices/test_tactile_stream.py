@@ -42,9 +42,13 @@ def test_the_gelsight_driver_reads_the_stream_and_sees_it_stall(
             time.sleep(0.5)
             latest = gel.latest_sample()
             assert latest is not None and time.monotonic_ns() - latest.t_ns > 300_000_000  # no new frame
+            resumed_ns = time.monotonic_ns()
             stream.resume()
+            # a frame that was on its way when the stream stalled may come first: the next ones are new
             fresh = gel.read(timeout_s=5.0)
-            assert time.monotonic_ns() - fresh.t_ns < 200_000_000 and gel.error is None
+            while fresh.t_ns < resumed_ns and time.monotonic_ns() - resumed_ns < 5_000_000_000:
+                fresh = gel.read(timeout_s=5.0)
+            assert fresh.t_ns >= resumed_ns and gel.error is None
     finally:
         stream.stop()
     assert not os.path.exists(stream.fifo)
