@@ -30,9 +30,11 @@ import numpy as np
 from app.cli.output import progress
 from app.services.emulated_rig import start_emulated_hardware
 from app.services.rig_runtime import RigRuntime
+from farm_core.devices.interfaces import Arm
 from farm_core.devices.samples import ArmState
-from farm_core.errors import DeviceError, SafetyError
+from farm_core.errors import ConfigurationError, DeviceError, SafetyError
 from farm_core.rig import build_rig, load_rig_config
+from farm_core.rig.emulated import EmulatedHardware
 
 TARGET_MS = 50.0
 #: below this TCP speed (m/s) the arm counts as at rest
@@ -50,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, default=None, help="where the emulators' files go (default: temp)")
 
 
-def _stream(rig_arm: Any, direction: float, speed_m_s: float, seconds: float) -> None:
+def _stream(rig_arm: Arm, direction: float, speed_m_s: float, seconds: float) -> None:
     """Stream targets moving the TCP along y at ``speed_m_s`` for ``seconds``."""
     T = np.array(rig_arm.current_pose(), dtype=np.float64)
     period = 1.0 / STREAM_RATE_HZ
@@ -78,7 +80,7 @@ def _arm_after(states: list[ArmState], t0_ns: int) -> tuple[float | None, float]
     return (rest_ns - t0_ns) / 1e6, travel * 1e3
 
 
-def _poll_torque_off(hardware: Any, t0_ns: int, out: list[int]) -> None:
+def _poll_torque_off(hardware: EmulatedHardware, t0_ns: int, out: list[int]) -> None:
     """Read the XL430 emulator's ``torque_enable`` from ``t0_ns`` on until it is 0; append when it was."""
     while time.monotonic_ns() - t0_ns < 1e9:
         if hardware.command("register torque_enable")["value"] == 0:
@@ -86,7 +88,7 @@ def _poll_torque_off(hardware: Any, t0_ns: int, out: list[int]) -> None:
             return
 
 
-def _trial(runtime: RigRuntime, hardware: Any, direction: float, speed: float) -> dict[str, Any]:
+def _trial(runtime: RigRuntime, hardware: EmulatedHardware, direction: float, speed: float) -> dict[str, Any]:
     rig = runtime.rig
     assert rig is not None and rig.arm is not None
     states: list[ArmState] = []
@@ -132,7 +134,7 @@ def _summary(trials: list[dict[str, Any]], key: str) -> dict[str, float | None]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.trials < 1 or not 0.0 < args.speed <= 0.2:
-        raise DeviceError("--trials must be >= 1 and --speed in (0, 0.2] m/s")
+        raise ConfigurationError("--trials must be >= 1 and --speed in (0, 0.2] m/s")
     cfg = load_rig_config(args.rig)
     with tempfile.TemporaryDirectory(prefix="farm-bench-estop-") as tmp:
         data_dir = args.data_dir or Path(tmp)

@@ -40,7 +40,7 @@ from app.services.errors import UnavailableError
 from farm_core.errors import FarmError
 from farm_core.eval.episode import EpisodeHook, EpisodeLimits, run_episode
 from farm_core.eval.records import RolloutRecord
-from farm_core.policy.preload import preload_policy_stack as load_policy_stack
+from farm_core.policy.preload import preload_policy_stack
 from farm_core.recording import DerivedStream, EpisodeMeta, Recorder, RecorderConfig, scan_episodes
 from farm_core.recording.derived import feats_force_stream
 from farm_core.rig import Rig
@@ -327,13 +327,14 @@ def preload_sensor_estimator(tactile: Any) -> None:
         log.warning("FEATS estimator for the sensor's marker reference not preloaded: %s", err)
 
 
-def preload_policy_stack() -> None:
-    """Import torch and diffusers now, and build the shared FEATS estimator. Deployment runs load them in a
-    worker thread; doing that for the first time while the simulated rig renders through Mesa's EGL
-    crashes the process (triton's and Mesa's LLVM collide), so the server loads them before the rig
-    starts. The estimator's backend takes seconds to build; built here, no episode start waits for it
-    (a sensor with its own marker reference: :func:`preload_sensor_estimator` once the rig is up)."""
-    load_policy_stack()
+def preload_server_stack() -> None:
+    """Import torch and diffusers now (:func:`~farm_core.policy.preload.preload_policy_stack`), and build
+    the shared FEATS estimator. Deployment runs load them in a worker thread; doing that for the first
+    time while the simulated rig renders through Mesa's EGL crashes the process (triton's and Mesa's LLVM
+    collide), so the server loads them before the rig starts. The estimator's backend takes seconds to
+    build; built here, no episode start waits for it (a sensor with its own marker reference:
+    :func:`preload_sensor_estimator` once the rig is up)."""
+    preload_policy_stack()
     try:
         from farm_core.force.estimator import SIM_WEIGHTS, shared_estimator
 

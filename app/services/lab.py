@@ -24,7 +24,7 @@ from app.db.session import Database
 from app.services.audit import AuditLog, add_audit
 from app.services.checkpoints import CheckpointService
 from app.services.datasets import DatasetService
-from app.services.default_adapters import preload_policy_stack, preload_sensor_estimator
+from app.services.default_adapters import preload_sensor_estimator, preload_server_stack
 from app.services.episodes import EpisodeService
 from app.services.job_service import JobService
 from app.services.jobs import JobManager
@@ -77,7 +77,7 @@ class Lab:
         self.recover_after_crash()
         self.checkpoints.register_shipped_policies()
         if self.settings.preload_policy_stack:
-            preload_policy_stack()
+            preload_server_stack()
         if self.settings.connect_rig:
             self.runtime.start()
             if self.settings.preload_policy_stack and self.runtime.rig is not None:

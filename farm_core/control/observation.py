@@ -6,11 +6,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
 from farm_core.control.rotation import pose9_from_matrix
+from farm_core.datasets.images import resize_area
 from farm_core.datasets.schema import (
     FORCE_IMAGE,
     IMAGE,
@@ -72,11 +72,6 @@ class ObservationBuilder(Protocol):
     def __call__(self, snapshot: RigSnapshot) -> dict[str, np.ndarray]: ...
 
 
-def resize_rgb(image: npt.NDArray[np.uint8], size: int = IMAGE_SIZE) -> npt.NDArray[np.uint8]:
-    """HxWx3 uint8 RGB -> size x size x 3 (area interpolation)."""
-    return np.asarray(cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA), dtype=np.uint8)
-
-
 @dataclass
 class VariantObservationBuilder:
     """Builds the features a variant's policy sees from a snapshot.
@@ -101,10 +96,10 @@ class VariantObservationBuilder:
         blank = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
         for name in IMAGE_FEATURES[self.variant]:
             if name == IMAGE:
-                out[name] = resize_rgb(snapshot.camera.image) if snapshot.camera is not None else blank
+                out[name] = resize_area(snapshot.camera.image, IMAGE_SIZE) if snapshot.camera is not None else blank
             elif name == TACTILE_IMAGE:
                 img = snapshot.tactile.image if snapshot.tactile is not None else None
-                out[name] = resize_rgb(img) if img is not None else blank
+                out[name] = resize_area(img, IMAGE_SIZE) if img is not None else blank
             elif name == FORCE_IMAGE and self.force_image_fn is not None:
                 grid = snapshot.force.grid_n if snapshot.force is not None else None
                 out[name] = self.force_image_fn(grid if grid is not None else np.zeros((3, 24, 32)))

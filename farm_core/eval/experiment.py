@@ -493,7 +493,6 @@ __all__ = [
     "ExperimentResult",
     "StageStore",
     "get_profile",
-    "preload_policy_stack",
     "reset_experiment",
     "run_experiment",
     "train_policy",

@@ -16,14 +16,14 @@ import uvicorn
 
 from app.config import Settings
 from app.main import build_lab, create_app
-from app.services.default_adapters import preload_policy_stack
+from app.services.default_adapters import preload_server_stack
 from app.services.lab import Lab
 from app.services.tokens import create_token
 
 # torch/diffusers must be loaded before anything in this process renders through Mesa's EGL (a deployment
 # run loading them later, while or after the simulated rig rendered, can crash the process): collection
 # imports this file before any test runs
-preload_policy_stack()
+preload_server_stack()
 
 #: a light simulated rig for tests: real-time stepping, small camera frames
 TEST_RIG_TOML = """
